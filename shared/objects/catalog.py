@@ -1,0 +1,216 @@
+"""The object catalog: names, aliases, category, models, symmetry and physical data per object.
+
+The data lives in catalog.json next to this module; this module loads and validates it and
+answers name lookups. Every pose of an object is the pose of its mesh frame (origin at the
+centre of the bottom face, z up, `front` along its stated axis), never a centre-of-mass frame.
+
+    from shared.objects.catalog import load_catalog
+    mug = load_catalog().get("Coffee Mug")
+    points = mug.sample_points(2000)              # model points in the mesh frame
+    rotations = mug.symmetry.rotations()          # (n, 3, 3), identity first
+
+URDFs reference their meshes as ../meshes/<file>: pinocchio needs package_dirs=[urdf.parent],
+PyBullet needs URDF_USE_INERTIA_FROM_FILE (it otherwise recomputes inertia from the hulls).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass
+from functools import cache, cached_property
+from pathlib import Path
+
+import numpy as np
+
+from .mesh import Mesh, read_obj, sample_surface
+
+CATALOG_PATH = Path(__file__).with_name("catalog.json")
+ROLES = ("task", "distractor", "fixture")
+_ARTICLES = ("the ", "a ", "an ")
+
+
+class UnknownObjectError(LookupError):
+    """A name that matches no object of the catalog; the message lists the known names."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def normalize_name(text: str) -> str:
+    """Lower case, separators as single spaces, no leading article: "The Barcode_Scanner" ->
+    "barcode scanner"."""
+    words = re.sub(r"[^a-z0-9]+", " ", text.lower()).strip()
+    for article in _ARTICLES:
+        if words.startswith(article):
+            words = words[len(article):]
+    return words
+
+
+@dataclass(frozen=True)
+class Symmetry:
+    """Rotations of the mesh frame that map the model onto itself (only those that keep the
+    object resting on its bottom face are listed): none, `order` steps or continuous about
+    `axis`."""
+
+    type: str                                   # "none" | "discrete" | "continuous"
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    order: int = 1
+
+    def __post_init__(self):
+        if self.type not in ("none", "discrete", "continuous"):
+            raise ValueError(f"unknown symmetry type {self.type!r}")
+        if self.type == "discrete" and self.order < 2:
+            raise ValueError("a discrete symmetry needs order >= 2")
+        if not math.isclose(float(np.linalg.norm(self.axis)), 1.0, abs_tol=1e-9):
+            raise ValueError(f"symmetry axis {self.axis} is not a unit vector")
+
+    def rotations(self, continuous_steps: int = 36) -> np.ndarray:
+        """(n, 3, 3) rotation matrices, identity first; a continuous symmetry is discretised
+        into `continuous_steps` equal steps (10° by default)."""
+        steps = {"none": 1, "discrete": self.order, "continuous": continuous_steps}[self.type]
+        angles = 2.0 * np.pi * np.arange(steps) / steps
+        k = np.asarray(self.axis, dtype=np.float64)
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        s, c = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+        return np.eye(3) + s * K + (1.0 - c) * (K @ K)  # Rodrigues
+
+    @classmethod
+    def from_json(cls, data: dict) -> "Symmetry":
+        return cls(data["type"], tuple(data.get("axis", (0.0, 0.0, 1.0))), data.get("order", 1))
+
+
+@dataclass(frozen=True)
+class Friction:
+    """Contact coefficients written to the URDF (PyBullet multiplies those of the two bodies)."""
+
+    lateral: float
+    rolling: float
+    spinning: float
+
+
+@dataclass(frozen=True)
+class CatalogObject:
+    name: str
+    role: str                      # "task" | "distractor" | "fixture"
+    category: str                  # selects the planner's pre-manipulation offsets
+    aliases: tuple[str, ...]
+    description: str
+    mesh_path: Path                # visual model = perception's CAD model
+    collision_path: Path           # convex pieces, one OBJ object each
+    urdf_path: Path
+    front: tuple[float, float, float]
+    symmetry: Symmetry
+    mass: float                    # kg
+    rgba: tuple[float, float, float, float]
+    friction: Friction
+    diameter: float                # m, largest distance between two model points
+    extents: tuple[float, float, float]  # m, bounding box of the model in its frame
+
+    @cached_property
+    def mesh(self) -> Mesh:
+        return read_obj(self.mesh_path)
+
+    @cached_property
+    def footprint_radius(self) -> float:
+        """Radius about the z axis of the frame that encloses the model (for placement)."""
+        return float(np.linalg.norm(self.mesh.vertices[:, :2], axis=1).max())
+
+    def sample_points(self, count: int, seed: int = 0) -> np.ndarray:
+        """`count` points uniformly on the model surface (mesh frame), reproducible per seed."""
+        return sample_surface(self.mesh, count, seed)[0]
+
+
+@dataclass(frozen=True)
+class Catalog:
+    objects: tuple[CatalogObject, ...]
+
+    def __post_init__(self):
+        self._check_unique_names()
+
+    def _check_unique_names(self):
+        owner: dict[str, str] = {}
+        for obj in self.objects:
+            for alias in {obj.name, *obj.aliases}:
+                key = normalize_name(alias)
+                if owner.setdefault(key, obj.name) != obj.name:
+                    raise ValueError(f"alias {alias!r} names both {owner[key]!r} and {obj.name!r}")
+
+    @cached_property
+    def _by_alias(self) -> dict[str, CatalogObject]:
+        return {normalize_name(a): o for o in self.objects for a in (o.name, *o.aliases)}
+
+    def names(self, role: str | None = None) -> list[str]:
+        return [o.name for o in self.objects if role is None or o.role == role]
+
+    def get(self, name: str) -> CatalogObject:
+        """Tolerant lookup by name or alias: case, separators, a leading article and a plural
+        "s" do not matter ("The coffee-mugs" -> mug)."""
+        key = normalize_name(name)
+        match = self._by_alias.get(key) or self._by_alias.get(key.removesuffix("s"))
+        if match is None:
+            raise UnknownObjectError(f"unknown object {name!r}; known objects: "
+                                     f"{', '.join(self.names())}")
+        return match
+
+    def __getitem__(self, name: str) -> CatalogObject:
+        return self.get(name)
+
+    def __contains__(self, name: str) -> bool:
+        try:
+            self.get(name)
+        except UnknownObjectError:
+            return False
+        return True
+
+    def __iter__(self):
+        return iter(self.objects)
+
+
+def _object_from_json(data: dict, defaults: dict, root: Path, check_files: bool) -> CatalogObject:
+    name = data["name"]
+    obj = CatalogObject(
+        name=name, role=data["role"], category=data["category"],
+        aliases=tuple(data.get("aliases", ())), description=data.get("description", ""),
+        mesh_path=root / data["mesh"], collision_path=root / data["collision"],
+        urdf_path=root / data["urdf"], front=tuple(data["front"]),
+        symmetry=Symmetry.from_json(data["symmetry"]), mass=float(data["mass"]),
+        rgba=tuple(data["rgba"]),
+        friction=Friction(**{**defaults["friction"], **data.get("friction", {})}),
+        diameter=float(data["diameter"]), extents=tuple(data["extents"]))
+    problems = []
+    if obj.role not in ROLES:
+        problems.append(f"role must be one of {ROLES}")
+    if not obj.category:
+        problems.append("category is empty")
+    if not obj.mass > 0:
+        problems.append("mass must be positive")
+    if len(obj.rgba) != 4 or not all(0.0 <= c <= 1.0 for c in obj.rgba):
+        problems.append("rgba needs four values in [0, 1]")
+    if not math.isclose(float(np.linalg.norm(obj.front)), 1.0, abs_tol=1e-9):
+        problems.append("front must be a unit vector")
+    if check_files:
+        problems += [f"missing file {p}" for p in (obj.mesh_path, obj.collision_path,
+                                                   obj.urdf_path) if not p.is_file()]
+    if problems:
+        raise ValueError(f"catalog object {name!r}: " + "; ".join(problems))
+    return obj
+
+
+def load_catalog(path: str | Path = CATALOG_PATH, check_files: bool = True) -> Catalog:
+    """Load and validate a catalog file (the default one is cached)."""
+    if Path(path) == CATALOG_PATH and check_files:
+        return _default_catalog()
+    return _read_catalog(Path(path), check_files)
+
+
+def _read_catalog(path: Path, check_files: bool) -> Catalog:
+    data = json.loads(path.read_text())
+    return Catalog(tuple(_object_from_json(o, data["defaults"], path.parent, check_files)
+                         for o in data["objects"]))
+
+
+@cache
+def _default_catalog() -> Catalog:
+    return _read_catalog(CATALOG_PATH, check_files=True)

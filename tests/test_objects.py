@@ -1,0 +1,222 @@
+"""Object models and catalog: generated files, mesh quality, dimensions, symmetry, lookups."""
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pybullet as p
+import pytest
+from scipy.spatial import ConvexHull, cKDTree
+
+from shared.objects.catalog import (CATALOG_PATH, Symmetry, UnknownObjectError, load_catalog,
+                                    normalize_name)
+from shared.objects.generate import OBJECTS_DIR, PYBULLET_HULL_MARGIN, generate
+from shared.objects.mesh import (diameter, is_watertight, mass_properties, read_obj_parts,
+                                 sample_surface)
+from shared.workcell import TABLE
+
+CATALOG = load_catalog()
+OBJECTS = [o.name for o in CATALOG]
+
+# (x, y, z) extents in metres with tolerance: the sizes the models were designed to.
+EXPECTED_EXTENTS = {
+    "cup": ((0.080, 0.080, 0.100), 0.003),
+    "mug": ((0.115, 0.082, 0.095), 0.005),
+    "scanner": ((0.135, 0.064, 0.172), 0.010),
+    "loopy": ((0.175, 0.140, 0.200), 0.015),
+    "toy": ((0.050, 0.030, 0.041), 0.005),
+    "sanitizer": ((0.076, 0.068, 0.189), 0.005),
+    "tray": ((0.280, 0.400, 0.030), 0.003),
+    "cube": ((0.060, 0.060, 0.060), 0.001),
+    "can": ((0.066, 0.066, 0.122), 0.001),
+    "book": ((0.180, 0.130, 0.030), 0.001),
+    "bowl": ((0.150, 0.150, 0.060), 0.001),
+    "table": ((TABLE.x_max - TABLE.x_min, TABLE.y_max - TABLE.y_min, TABLE.top_z), 1e-6),
+}
+
+
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("objects")
+    generate(out)
+    return out
+
+
+def test_generate_reproduces_committed_files(regenerated):
+    written = sorted(p.relative_to(regenerated) for p in regenerated.rglob("*") if p.is_file())
+    assert written, "generate wrote nothing"
+    for relative in written:
+        committed = OBJECTS_DIR / relative
+        assert committed.is_file(), f"{relative} is generated but not committed"
+        if relative.suffix == ".png":  # encoders may differ; the pixels must not
+            assert np.array_equal(cv2.imread(str(committed)), cv2.imread(str(regenerated / relative)))
+        else:
+            assert committed.read_bytes() == (regenerated / relative).read_bytes(), \
+                f"{relative} differs from generate.py's output: run python -m shared.objects.generate"
+
+
+@pytest.mark.parametrize("name", OBJECTS)
+def test_catalog_entry_matches_its_mesh(name):
+    obj = CATALOG[name]
+    assert obj.category and obj.symmetry and obj.mass > 0
+    for path in (obj.mesh_path, obj.collision_path, obj.urdf_path):
+        assert path.is_file()
+    assert obj.diameter == pytest.approx(diameter(obj.mesh.vertices), abs=2e-6)
+    assert np.allclose(obj.extents, obj.mesh.extents, atol=2e-6)
+
+
+@pytest.mark.parametrize("name", OBJECTS)
+def test_mesh_is_watertight_outward_and_sized(name):
+    obj = CATALOG[name]
+    mesh = obj.mesh
+    assert is_watertight(mesh)
+    volume, _, _ = mass_properties(mesh, obj.mass)
+    assert volume > 0, "faces must wind counter-clockwise seen from outside"
+    expected, tolerance = EXPECTED_EXTENTS[name]
+    assert np.allclose(mesh.extents, expected, atol=tolerance)
+    # sampled normals point away from the solid: a step outwards leaves it (stays off the mesh)
+    points, normals = sample_surface(mesh, 500, seed=1)
+    assert (normals @ np.array([0, 0, -1]))[points[:, 2] < 1e-9].min(initial=1) > 0.99
+
+
+@pytest.mark.parametrize("name", OBJECTS)
+def test_frame_origin_is_on_the_support_face(name):
+    vertices = CATALOG[name].mesh.vertices
+    assert vertices[:, 2].min() == pytest.approx(0.0, abs=1e-6)
+    support = vertices[vertices[:, 2] < 1e-4, :2]
+    hull = ConvexHull(support)
+    assert (hull.equations[:, -1] < -1e-3).all(), "origin must lie inside the support polygon"
+
+
+@pytest.mark.parametrize("name", OBJECTS)
+def test_collision_pieces_are_convex_and_cover_the_model(name):
+    obj = CATALOG[name]
+    pieces = list(read_obj_parts(obj.collision_path).values())
+    planes = []
+    for piece in pieces:
+        assert is_watertight(piece)
+        hull = ConvexHull(piece.vertices)
+        # convex: as large as its hull (up to the files' 1 µm rounding)
+        assert mass_properties(piece, 1.0)[0] == pytest.approx(hull.volume, rel=2e-3)
+        planes.append(hull.equations)
+    # model vertices lie inside (or within 1.5 mm of) some piece inflated by the margin
+    vertices = obj.mesh.vertices[::max(1, len(obj.mesh.vertices) // 2000)]
+    outside = np.min([np.max(vertices @ eq[:, :3].T + eq[:, 3], axis=1)
+                      for eq in planes], axis=0) - PYBULLET_HULL_MARGIN
+    assert outside.max() < 1.5e-3
+    lo, hi = obj.mesh.bounds
+    for piece in pieces:
+        assert (piece.vertices >= lo - 1e-3).all() and (piece.vertices <= hi + 1e-3).all()
+
+
+@pytest.mark.parametrize("name", [n for n in OBJECTS if CATALOG[n].role == "task"])
+def test_symmetry_is_what_the_catalog_says(name):
+    """Points turned by each listed symmetry land on the model as closely as other samples do;
+    an object listed without symmetry has a part that a half turn moves off the model."""
+    obj = CATALOG[name]
+    surface = cKDTree(obj.sample_points(100_000, seed=2))
+    points = obj.sample_points(2000, seed=3)
+    baseline = surface.query(points)[0].mean()  # sampling density alone
+    for R in obj.symmetry.rotations(continuous_steps=8)[1:]:
+        assert surface.query(points @ R.T)[0].mean() < baseline + 5e-4
+    if obj.symmetry.type == "none":
+        half_turn = Symmetry("discrete", order=2).rotations()[1]
+        assert surface.query(points @ half_turn.T)[0].max() > 0.1 * obj.diameter
+
+
+def test_symmetry_rotations():
+    assert Symmetry("none").rotations().shape == (1, 3, 3)
+    tray = CATALOG["tray"].symmetry.rotations()
+    assert np.allclose(tray[1], np.diag([-1, -1, 1]))
+    cup = CATALOG["cup"].symmetry.rotations(continuous_steps=36)
+    assert cup.shape == (36, 3, 3) and np.allclose(cup[0], np.eye(3))
+    assert np.allclose(cup @ np.swapaxes(cup, 1, 2), np.eye(3))
+    with pytest.raises(ValueError):
+        Symmetry("mirror")
+
+
+def test_front_axes_point_at_the_asymmetric_features():
+    mug = CATALOG["mug"].mesh.vertices
+    assert mug[:, 0].max() > -mug[:, 0].min() + 0.025          # handle on +x
+    tray = CATALOG["tray"].mesh.extents
+    assert tray[1] > tray[0]                                     # handles at ±y
+    sanitizer = CATALOG["sanitizer"].mesh.vertices
+    assert sanitizer[:, 0].max() > -sanitizer[:, 0].min() + 0.005  # nozzle on +x
+
+
+@pytest.mark.parametrize("query, name", [
+    ("cup", "cup"), ("Coffee Mug", "mug"), ("barcode scanner", "scanner"),
+    ("the Barcode_Scanner", "scanner"), ("LOOPY", "loopy"), ("plush", "loopy"),
+    ("doll", "loopy"), ("toy", "toy"), ("hand sanitizer", "sanitizer"), ("bottle", "sanitizer"),
+    ("a tray", "tray"), ("  Trays ", "tray"), ("soda-can", "can"),
+])
+def test_alias_lookup_is_tolerant(query, name):
+    assert CATALOG.get(query).name == name
+    assert query in CATALOG
+
+
+def test_unknown_names_list_the_known_ones():
+    with pytest.raises(UnknownObjectError, match="known objects: cup, mug"):
+        CATALOG.get("spaceship")
+    assert "spaceship" not in CATALOG
+    assert normalize_name(" The  Hand-Sanitizer ") == "hand sanitizer"
+
+
+def test_catalog_validation(tmp_path):
+    text = CATALOG_PATH.read_text().replace('"mass": 0.3, "rgba": [0.72', '"mass": -1, "rgba": [0.72')
+    (tmp_path / "catalog.json").write_text(text)
+    with pytest.raises(ValueError, match="'mug': mass must be positive"):
+        load_catalog(tmp_path / "catalog.json", check_files=False)
+    text = CATALOG_PATH.read_text().replace('"aliases": ["tray"', '"aliases": ["cup", "tray"')
+    (tmp_path / "catalog.json").write_text(text)
+    with pytest.raises(ValueError, match="alias 'cup' names both"):
+        load_catalog(tmp_path / "catalog.json", check_files=False)
+
+
+def test_sample_points_are_on_the_surface_and_reproducible():
+    cup = CATALOG["cup"]
+    a, b = cup.sample_points(1000, seed=3), cup.sample_points(1000, seed=3)
+    assert np.array_equal(a, b) and not np.array_equal(a, cup.sample_points(1000, seed=4))
+    radius = np.linalg.norm(a[:, :2], axis=1)
+    assert radius.max() <= 0.040 + 1e-9 and a[:, 2].min() >= 0.0
+
+
+# --- the physics models collide as their shape ------------------------------------------------
+
+@pytest.fixture()
+def client():
+    cid = p.connect(p.DIRECT)
+    p.setGravity(0, 0, -9.81, physicsClientId=cid)
+    yield cid
+    p.disconnect(cid)
+
+
+def _load(client, name, position=(0, 0, 0)):
+    return p.loadURDF(str(CATALOG[name].urdf_path), position, useFixedBase=True,
+                      flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=client)
+
+
+def _ray_hit_z(client, x, y, z_from=1.0, z_to=-1.0):
+    hit = p.rayTest((x, y, z_from), (x, y, z_to), physicsClientId=client)[0]
+    return None if hit[0] < 0 else hit[3][2]
+
+
+def test_cup_is_open(client):
+    _load(client, "cup")
+    assert _ray_hit_z(client, 0.0, 0.0) == pytest.approx(0.006, abs=2e-4)  # the inner floor
+
+
+def test_mug_handle_has_a_hole(client):
+    _load(client, "mug")
+    # straight down between the wall (x 0.041) and the handle bar (x 0.064..0.074)
+    assert _ray_hit_z(client, 0.052, 0.0, 0.06, 0.0) == pytest.approx(0.030, abs=5e-4)
+    outside = p.rayTest((0.2, 0, 0.05), (0, 0, 0.05), physicsClientId=client)[0]
+    assert outside[3][0] == pytest.approx(0.074, abs=5e-4)  # the bar's outer face
+    through = p.rayTest((0.060, 0, 0.05), (0, 0, 0.05), physicsClientId=client)[0]
+    assert through[3][0] == pytest.approx(0.041, abs=5e-4)  # the wall, seen through the hole
+
+
+def test_tray_handle_lip_overhangs(client):
+    _load(client, "tray")
+    # from below, outside the end wall (y 0.170..0.176), under the 24 mm lip (to y 0.200)
+    assert _ray_hit_z(client, 0.0, 0.19, -0.5, 0.5) == pytest.approx(0.026, abs=5e-4)
