@@ -1,0 +1,74 @@
+"""The service graph: one declarative table from which both deployments are derived.
+
+``ofa up`` (:mod:`deploy.launcher`) starts these processes locally; ``deploy/compose.yaml``,
+the router's access-control config and its credentials are rendered from the same table by
+:mod:`deploy.render` (``ofa deploy render``), and a test proves the committed files agree.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    name: str
+    kind: str  # "router" | "viewer" | "recorder" | "service"
+    module: str | None = None  # python -m <module> for kind "service"
+    depends_on: tuple[str, ...] = ()
+    restart: str = "on-failure"  # "always" | "on-failure" | "never"
+    # May this identity command the robot (execute / servo / hold)? Enforced by the router's ACL.
+    commands_robot: bool = False
+    env: dict = field(default_factory=dict)
+    ready_timeout_s: float = 60.0
+
+    @property
+    def on_bus(self) -> bool:
+        """Zenoh services report health over the bus; the rest are checked by their port."""
+        return self.kind == "service"
+
+
+# Ports of the infrastructure (the local launcher may move them; compose publishes these).
+ZENOH_PORT = 7447
+RERUN_GRPC_PORT = 9876
+RERUN_WEB_PORT = 9090
+
+# Identities that are not services but connect to the router (users, the `ofa` CLI).
+OPERATOR_IDENTITY = "operator"
+
+GRAPH: tuple[ServiceSpec, ...] = (
+    ServiceSpec("router", "router", restart="always"),
+    ServiceSpec("viewer", "viewer", restart="always"),
+    ServiceSpec("recorder", "recorder", depends_on=("viewer",), restart="always"),
+)
+
+
+def by_name(graph=GRAPH) -> dict[str, ServiceSpec]:
+    return {spec.name: spec for spec in graph}
+
+
+def start_order(graph=GRAPH) -> list[ServiceSpec]:
+    """Dependencies first (a topological order); raises on unknown names or cycles."""
+    specs = by_name(graph)
+    order, state = [], {}
+
+    def visit(name: str, path: tuple[str, ...]):
+        if name not in specs:
+            raise ValueError(f"{path[-1] if path else '?'} depends on unknown service {name!r}")
+        if state.get(name) == "done":
+            return
+        if state.get(name) == "visiting":
+            raise ValueError(f"dependency cycle: {' -> '.join(path + (name,))}")
+        state[name] = "visiting"
+        for dep in specs[name].depends_on:
+            visit(dep, path + (name,))
+        state[name] = "done"
+        order.append(specs[name])
+
+    for spec in graph:
+        visit(spec.name, ())
+    return order
+
+
+def bus_services(graph=GRAPH) -> list[ServiceSpec]:
+    return [s for s in graph if s.on_bus]

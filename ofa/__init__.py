@@ -1,0 +1,1 @@
+"""The `ofa` command line: launcher, tasks, viewer, benchmarks."""

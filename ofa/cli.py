@@ -1,0 +1,350 @@
+"""``ofa``: the command line of the runtime.
+
+Exit codes: 0 success; 1 the operation ran and failed (a task that did not succeed, an
+unhealthy service); 2 bad usage; 3 the bus could not deliver (no responder, timeout).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_BUS = 0, 1, 2, 3
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:4]
+
+
+# ---------------------------------------------------------------- up / down / status
+
+
+def launch_options(args):
+    from deploy.launcher import LaunchOptions
+
+    env = {}
+    if args.mode:
+        env["OFA_SIM_MODE"] = args.mode
+    return LaunchOptions(
+        run_id=args.run_id or new_run_id(),
+        runs_root=Path(args.runs),
+        robot=args.robot,
+        zenoh_port=args.port,
+        rerun_port=args.rerun_port,
+        web_port=args.web_port,
+        rerun=not args.no_rerun and os.environ.get("RERUN", "").lower() != "off",
+        acl=args.acl,
+        env=env,
+    )
+
+
+def cmd_up(args) -> int:
+    from deploy.launcher import Launcher, read_state, run_foreground
+    from shared.log import setup_logging
+
+    setup_logging("launcher")
+    options = launch_options(args)
+    if args.detach:
+        return _up_detached(args, options, read_state)
+
+    def on_ready(launcher):
+        print_state(launcher.state_dict())
+        print_viewer_hint(launcher.state_dict())
+        print("runtime up; Ctrl-C or `ofa down` stops it", flush=True)
+
+    return run_foreground(Launcher(options), on_ready)
+
+
+def _up_detached(args, options, read_state) -> int:
+    """Re-run ``ofa up`` in the background and return once everything is healthy."""
+    options.run_dir.mkdir(parents=True, exist_ok=True)
+    argv = [a for a in sys.argv[1:] if a not in ("--detach", "-d")]
+    cmd = [sys.executable, "-m", "ofa", *argv, "--run-id", options.run_id]
+    with open(options.run_dir / "launcher.log", "ab") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True)
+    while True:
+        state = read_state(options.runs_root, options.run_id)
+        if state and state.get("pid") == proc.pid and state["state"] == "running":
+            print_state(state)
+            print_viewer_hint(state)
+            return EXIT_OK
+        if proc.poll() is not None or (state and state["state"] == "failed"):
+            print(f"ofa up failed; see {options.run_dir / 'launcher.log'}", file=sys.stderr)
+            print((options.run_dir / "launcher.log").read_text()[-2000:], file=sys.stderr)
+            return EXIT_FAILED
+        time.sleep(0.1)
+
+
+def cmd_down(args) -> int:
+    from deploy.launcher import read_state, stop_launcher
+
+    state = read_state(Path(args.runs), args.run_id)
+    if state is None:
+        print("no runtime is up (no runs/current/launcher.json)")
+        return EXIT_OK
+    ok = stop_launcher(state)
+    print(f"run {state['run_id']} stopped" if ok else f"run {state['run_id']} did not stop", flush=True)
+    return EXIT_OK if ok else EXIT_FAILED
+
+
+def service_health(bus, names, timeout: float = 2.0) -> dict[str, dict]:
+    from shared.errors import OfaError
+
+    alive = bus.alive_services(timeout=1.0)
+    out = {}
+    for name in sorted(set(names) | alive):
+        try:
+            out[name] = bus.query(bus.keys.health(name), timeout=timeout)
+            out[name]["alive"] = name in alive
+        except OfaError as exc:
+            out[name] = {"name": name, "state": "down", "alive": name in alive, "last_error": exc.message}
+    return out
+
+
+def cmd_status(args) -> int:
+    from deploy.graph import bus_services
+    from deploy.launcher import read_state
+    from shared.bus import Bus, BusConfig
+
+    state = read_state(Path(args.runs), args.run_id)
+    connect = args.connect or (state or {}).get("zenoh")
+    config = BusConfig.from_env(**({"connect": [connect]} if connect else {}), robot=args.robot)
+    try:
+        bus = Bus(config)
+    except Exception as exc:
+        print(f"cannot reach the router at {', '.join(config.connect)}: {exc}", file=sys.stderr)
+        return EXIT_BUS
+    with bus:
+        health = service_health(bus, [s.name for s in bus_services()])
+    if args.json:
+        print(json.dumps({"launcher": state, "services": health}, indent=2))
+    else:
+        if state:
+            print(f"run {state['run_id']}  launcher pid {state['pid']}  state {state['state']}  router {state['zenoh']}")
+        print(f"{'service':<12} {'state':<10} {'alive':<6} {'pid':>7} {'uptime':>9}  last error")
+        for name, h in health.items():
+            uptime = f"{h['uptime_s']:.1f}s" if "uptime_s" in h else "-"
+            print(f"{name:<12} {h['state']:<10} {str(h['alive']).lower():<6} {h.get('pid') or '-':>7} {uptime:>9}  "
+                  f"{h.get('last_error') or ''}")
+    healthy = all(h["state"] == "ready" and h["alive"] for h in health.values())
+    return EXIT_OK if health and healthy else EXIT_FAILED
+
+
+def cmd_health(args) -> int:
+    """One service's health; the compose healthcheck runs this inside the container."""
+    from shared.bus import Bus
+    from shared.errors import OfaError
+
+    try:
+        with Bus() as bus:
+            h = bus.query(bus.keys.health(args.service), timeout=args.timeout)
+    except OfaError as exc:
+        print(json.dumps(exc.to_json()), file=sys.stderr)
+        return EXIT_BUS
+    except Exception as exc:
+        print(f"cannot reach the router: {exc}", file=sys.stderr)
+        return EXIT_BUS
+    print(json.dumps(h))
+    return EXIT_OK if h.get("state") == "ready" else EXIT_FAILED
+
+
+def print_state(state: dict) -> None:
+    print(f"run {state['run_id']}: {state['state']}  (router {state['zenoh']}, robot {state['robot']})")
+    for name, s in state["services"].items():
+        print(f"  {name:<12} {s['status']:<9} pid {s['pid']}  log {s['log']}")
+    if state.get("recording"):
+        print(f"  recording: {state['recording']}")
+
+
+def print_viewer_hint(state: dict) -> None:
+    if state.get("web_viewer"):
+        print(f"live viewer: open {state['web_viewer']}  (or run `ofa viewer` for the native viewer)")
+
+
+def cmd_viewer(args) -> int:
+    from deploy.launcher import read_state, rerun_cli
+
+    state = read_state(Path(args.runs), args.run_id) or {}
+    target = args.file or args.url or state.get("rerun_url") or "rerun+http://127.0.0.1:9876/proxy"
+    native = bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and not args.web
+    if native:
+        cmd = [rerun_cli(), target] if args.file else [rerun_cli(), "--connect", target]
+        print(" ".join(cmd), flush=True)
+        return subprocess.call(cmd)
+    if not args.file and state.get("web_viewer") and not args.url:
+        print(f"no display: open the web viewer at {state['web_viewer']}")
+        return EXIT_OK
+    cmd = [rerun_cli(), "--serve-web", "--web-viewer-port", str(args.web_port), target]
+    print(f"no display: serving the web viewer at http://127.0.0.1:{args.web_port} (Ctrl-C stops)", flush=True)
+    return subprocess.call(cmd)
+
+
+# ---------------------------------------------------------------- task
+
+
+def cmd_task(args) -> int:
+    from shared.bus import Bus, BusConfig
+    from shared.errors import OfaError
+
+    if not args.instruction and not args.task:
+        print("ofa task: give an instruction (ofa task \"grasp the cup\") or --task NAME", file=sys.stderr)
+        return EXIT_USAGE
+    request = {"task": args.task} if args.task else {"instruction": args.instruction}
+    if args.timeout:
+        request["timeout_s"] = args.timeout
+    config = BusConfig.from_env(**({"connect": [args.connect]} if args.connect else {}), robot=args.robot)
+    try:
+        bus = Bus(config)
+    except Exception as exc:
+        print(f"cannot reach the router at {', '.join(config.connect)}: {exc}", file=sys.stderr)
+        return EXIT_BUS
+    with bus:
+        if not args.json:
+            bus.subscribe(bus.keys.supervisor_status, lambda s, _k: _print_progress(s))
+        try:
+            result = bus.query(bus.keys.supervisor_task, request, timeout=(args.timeout or 300) + 10)
+        except OfaError as exc:
+            print(json.dumps(exc.to_json(), indent=2), file=sys.stderr)
+            return EXIT_BUS if exc.code in ("no_responder", "timeout") else EXIT_FAILED
+    print(json.dumps(result, indent=2))
+    return EXIT_OK if result.get("success") else EXIT_FAILED
+
+
+def _print_progress(status: dict) -> None:
+    stage = status.get("stage", "?")
+    detail = status.get("detail", "")
+    print(f"[{status.get('elapsed_s', 0):6.2f}s] {stage:<16} {detail}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------- misc
+
+
+def cmd_keys(_args) -> int:
+    from shared.keys import markdown_table
+
+    print(markdown_table())
+    return EXIT_OK
+
+
+def cmd_deploy(args) -> int:
+    from deploy.render import render
+
+    stale = render(check=args.check)
+    for path in stale:
+        print(("stale: " if args.check else "wrote ") + str(path))
+    return EXIT_FAILED if (args.check and stale) else EXIT_OK
+
+
+def cmd_demo(args) -> int:
+    from ofa.demo import run_demo
+    from shared.log import setup_logging
+
+    setup_logging("demo")
+    return run_demo(args.run_id or new_run_id(), Path(args.runs))
+
+
+def cmd_bench(args) -> int:
+    from ofa.bench import run_bench
+
+    return run_bench(args.what, args)
+
+
+# ---------------------------------------------------------------- parser
+
+
+def _add_bus_args(p):
+    p.add_argument("--robot", default=None, help="robot namespace (default $OFA_ROBOT or sim0)")
+    p.add_argument("--connect", default=None, help="router endpoint (default $OFA_ZENOH_CONNECT or the running launcher's)")
+
+
+def _add_run_args(p):
+    p.add_argument("--runs", default="runs", help="runs folder (default runs/)")
+    p.add_argument("--run-id", default=None, help="run id (default: runs/current)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from deploy.graph import RERUN_GRPC_PORT, RERUN_WEB_PORT, ZENOH_PORT
+
+    parser = argparse.ArgumentParser(prog="ofa", description="Object-Focus Actor runtime")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("up", help="start the router, the Rerun recorder and every service locally")
+    _add_run_args(p)
+    p.add_argument("-d", "--detach", action="store_true", help="return once all services are healthy")
+    p.add_argument("--robot", default="sim0")
+    p.add_argument("--port", type=int, default=ZENOH_PORT, help="Zenoh router port on 127.0.0.1")
+    p.add_argument("--rerun-port", type=int, default=RERUN_GRPC_PORT)
+    p.add_argument("--web-port", type=int, default=RERUN_WEB_PORT)
+    p.add_argument("--no-rerun", action="store_true", help="no viewer, no recording")
+    p.add_argument("--acl", action="store_true", help="run the router with deploy/zenoh/router.json5 access control")
+    p.add_argument("--mode", choices=["realtime", "lockstep"], default=None, help="sim time mode")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("down", help="stop the runtime started by `ofa up`")
+    _add_run_args(p)
+    p.set_defaults(func=cmd_down)
+
+    p = sub.add_parser("status", help="list services with their health")
+    _add_run_args(p)
+    _add_bus_args(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("health", help="one service's health (exit 0 when ready)")
+    p.add_argument("service")
+    p.add_argument("--timeout", type=float, default=3.0)
+    p.set_defaults(func=cmd_health)
+
+    p = sub.add_parser("task", help='run a task: ofa task "grasp the cup"')
+    p.add_argument("instruction", nargs="?", default=None)
+    p.add_argument("--task", default=None, help="task name instead of an instruction, e.g. grasp_cup")
+    p.add_argument("--timeout", type=float, default=None, help="task timeout in seconds")
+    p.add_argument("--json", action="store_true", help="print only the JSON result")
+    _add_bus_args(p)
+    p.set_defaults(func=cmd_task)
+
+    p = sub.add_parser("viewer", help="open the live Rerun viewer (native with a display, else web)")
+    _add_run_args(p)
+    p.add_argument("--file", default=None, help="open a recording (.rrd) instead of the live stream")
+    p.add_argument("--url", default=None, help="gRPC URL of a Rerun proxy")
+    p.add_argument("--web", action="store_true", help="web viewer even when a display exists")
+    p.add_argument("--web-port", type=int, default=RERUN_WEB_PORT + 1)
+    p.set_defaults(func=cmd_viewer)
+
+    p = sub.add_parser("keys", help="print the key-expression table (Markdown)")
+    p.set_defaults(func=cmd_keys)
+
+    p = sub.add_parser("deploy", help="render deploy/compose.yaml and the router config from the service graph")
+    p.add_argument("action", choices=["render"])
+    p.add_argument("--check", action="store_true", help="only report files that differ")
+    p.set_defaults(func=cmd_deploy)
+
+    p = sub.add_parser("demo", help="the main job: bring the runtime up, run the demo, shut down (make demo)")
+    _add_run_args(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("bench", help="benchmarks, side by side in one run")
+    p.add_argument("what", choices=["bus"])
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--repeats", type=int, default=50)
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""The `ofa` command line, run as a user runs it (a subprocess), against real routers."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+
+from deploy.launcher import free_port, pid_alive
+from tests.conftest import ROOT
+
+
+def ofa(*args, env=None, timeout=120):
+    return subprocess.run([sys.executable, "-m", "ofa", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+@pytest.fixture
+def fake_supervisor(bus):
+    """A stand-in supervisor queryable that publishes progress and answers like the real one."""
+    requests = []
+
+    def on_task(req):
+        requests.append(req.value)
+        for stage in ("LOCATE", "POSE", "DONE"):
+            bus.put(bus.keys.supervisor_status, {"stage": stage, "detail": "ok", "elapsed_s": 0.1})
+            time.sleep(0.05)
+        ok = req.value.get("instruction") != "grasp the vase"
+        return {"ok": ok, "success": ok, "task": "grasp_cup", "object": "cup", "stages": [], "error": None if ok else "no"}
+
+    bus.queryable(bus.keys.supervisor_task, on_task)
+    time.sleep(0.3)
+    return requests
+
+
+def test_task_prints_progress_and_result_and_exits_zero_on_success(fake_supervisor, router):
+    out = ofa("task", "grasp the cup", "--connect", router, "--robot", "test0")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["success"] is True
+    assert "LOCATE" in out.stderr and "DONE" in out.stderr
+    assert fake_supervisor[-1] == {"instruction": "grasp the cup"}
+
+
+def test_task_exit_codes(fake_supervisor, router):
+    assert ofa("task", "grasp the vase", "--connect", router, "--robot", "test0").returncode == 1
+    out = ofa("task", "--task", "grasp_cup", "--timeout", "30", "--json", "--connect", router, "--robot", "test0")
+    assert out.returncode == 0 and fake_supervisor[-1] == {"task": "grasp_cup", "timeout_s": 30.0}
+    assert ofa("task", "--connect", router).returncode == 2
+    out = ofa("task", "grasp the cup", "--connect", router, "--robot", "nobody")
+    assert out.returncode == 3 and "no_responder" in out.stderr
+
+
+def test_task_without_a_router_is_a_clear_error():
+    out = ofa("task", "grasp the cup", "--connect", f"tcp/127.0.0.1:{free_port()}")
+    assert out.returncode == 3 and "cannot reach the router" in out.stderr
+
+
+def test_up_detach_status_down(tmp_path):
+    ports = [str(free_port()) for _ in range(3)]
+    runs = str(tmp_path / "runs")
+    out = ofa("up", "--detach", "--runs", runs, "--port", ports[0], "--rerun-port", ports[1], "--web-port", ports[2])
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "running" in out.stdout and "live viewer: open http://127.0.0.1:" in out.stdout
+    state = json.loads((tmp_path / "runs" / "current" / "launcher.json").read_text())
+    assert state["state"] == "running" and {s["status"] for s in state["services"].values()} == {"healthy"}
+    status = ofa("status", "--runs", runs, "--json")
+    assert json.loads(status.stdout)["launcher"]["run_id"] == state["run_id"]
+    assert ofa("keys").stdout.count("ofa/<robot>/") > 10
+    down = ofa("down", "--runs", runs)
+    assert down.returncode == 0 and "stopped" in down.stdout
+    pids = [s["pid"] for s in state["services"].values()] + [state["pid"]]
+    assert not any(pid_alive(p) for p in pids)
+    assert (tmp_path / "runs" / state["run_id"] / "recording.rrd").exists()
+    assert ofa("down", "--runs", runs).returncode == 0  # nothing left to stop is fine
+
+
+def test_help_lists_the_commands():
+    out = ofa("--help")
+    for cmd in ("up", "down", "status", "task", "viewer", "bench"):
+        assert cmd in out.stdout
+
+
+def test_bench_bus_runs_and_reports_zero_copy():
+    out = ofa("bench", "bus", "--json", "--repeats", "3", timeout=300)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["decode_zero_copy"] is True and result["frame_ratio"] > 0

@@ -1,0 +1,151 @@
+"""The local launcher: start all, health, restart with backoff, clean stop, no orphans."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy.graph import ServiceSpec
+from deploy.launcher import Launcher, LaunchError, LaunchOptions, free_port, pid_alive
+from tests.conftest import ROOT
+from tests.test_bus import wait_for
+
+ECHO = "tests.fixtures.echo_service"
+
+
+def echo(name, **kw):
+    return ServiceSpec(name, "service", ECHO, env={"OFA_ECHO_NAME": name}, ready_timeout_s=30, **kw)
+
+
+GRAPH = (ServiceSpec("router", "router"), echo("alpha", depends_on=("router",)), echo("beta", depends_on=("alpha",)))
+
+
+def options(tmp_path, **kw):
+    return LaunchOptions(run_id="t1", runs_root=tmp_path, zenoh_port=free_port(), rerun=False,
+                         env={"PYTHONPATH": str(ROOT)}, **kw)
+
+
+@pytest.fixture
+def launcher(tmp_path):
+    la = Launcher(options(tmp_path), GRAPH)
+    yield la
+    la.down()
+
+
+def all_pids(la):
+    return [c.proc.pid for c in la.children.values() if c.proc]
+
+
+def test_up_starts_everything_healthy_and_down_leaves_no_process(launcher, tmp_path):
+    launcher.up()
+    assert launcher.state == "running"
+    assert {c.status for c in launcher.children.values()} == {"healthy"}
+    for name in ("alpha", "beta"):
+        assert launcher.bus.query(launcher.bus.keys.key(f"{name}/ping"), {"n": 1})["pong"] == {"n": 1}
+    state = json.loads((tmp_path / "t1" / "launcher.json").read_text())
+    assert state["state"] == "running" and set(state["services"]) == {"router", "alpha", "beta"}
+    assert (tmp_path / "current").resolve() == (tmp_path / "t1").resolve()
+    pids = all_pids(launcher)
+    launcher.down()
+    assert not any(pid_alive(p) for p in pids)
+    assert json.loads((tmp_path / "t1" / "launcher.json").read_text())["state"] == "stopped"
+    assert (tmp_path / "t1" / "logs" / "alpha.log").read_text().count("ready") >= 1
+
+
+def test_a_killed_service_is_restarted_with_backoff(launcher):
+    launcher.up()
+    victim = launcher.children["alpha"]
+    old_pid = victim.proc.pid
+    victim.proc.send_signal(signal.SIGKILL)
+    assert wait_for(lambda: (launcher.supervise_once(), victim.status == "crashed")[1], timeout=5)
+    assert victim.restart_at > time.monotonic() - 0.1  # waits out its backoff before restarting
+    assert wait_for(lambda: (launcher.supervise_once(), victim.status == "healthy")[1], timeout=30)
+    assert victim.proc.pid != old_pid and victim.restarts == 1 and victim.backoff_s == 1.0
+    assert launcher.bus.query(launcher.bus.keys.key("alpha/ping"), {})["pid"] == victim.proc.pid
+    assert launcher.children["beta"].status == "healthy"
+
+
+def test_a_service_that_exits_cleanly_with_on_failure_policy_is_not_restarted(launcher):
+    launcher.up()
+    child = launcher.children["beta"]
+    child.proc.send_signal(signal.SIGTERM)
+    child.proc.wait(10)
+    launcher.supervise_once()
+    assert child.status == "stopped" and child.restarts == 0
+
+
+def test_a_service_failing_at_start_fails_the_launch_and_stops_the_rest(tmp_path):
+    graph = (ServiceSpec("router", "router"),
+             ServiceSpec("broken", "service", ECHO, env={"OFA_ECHO_NAME": "broken", "OFA_ECHO_FAIL_SETUP": "1"}))
+    la = Launcher(options(tmp_path), graph)
+    with pytest.raises(LaunchError, match="broken exited with code 1 while starting .*broken.log"):
+        la.up()
+    assert la.state == "failed"
+    assert not any(pid_alive(p) for p in all_pids(la))
+    assert "setup failed on purpose" in (tmp_path / "t1" / "logs" / "broken.log").read_text()
+
+
+def test_port_in_use_is_a_clear_error(tmp_path, router_port, router):
+    la = Launcher(LaunchOptions(run_id="t2", runs_root=tmp_path, zenoh_port=router_port, rerun=False), GRAPH)
+    with pytest.raises(LaunchError, match=f"port {router_port} is taken"):
+        la.up()
+
+
+def test_children_die_with_a_sigkilled_launcher(tmp_path):
+    """No orphans even when the launcher itself is killed without a chance to clean up."""
+    port = free_port()
+    script = textwrap.dedent(f"""
+        import sys
+        from pathlib import Path
+        from deploy.launcher import Launcher, LaunchOptions, run_foreground
+        from tests.test_launcher import GRAPH
+        opts = LaunchOptions(run_id="t3", runs_root=Path({str(tmp_path)!r}), zenoh_port={port}, rerun=False,
+                             env={{"PYTHONPATH": {str(ROOT)!r}}})
+        sys.exit(run_foreground(Launcher(opts, GRAPH)))
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    state_file = tmp_path / "t3" / "launcher.json"
+    try:
+        assert wait_for(lambda: state_file.exists() and json.loads(state_file.read_text())["state"] == "running", 60)
+        pids = [s["pid"] for s in json.loads(state_file.read_text())["services"].values()]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert wait_for(lambda: not any(pid_alive(p) for p in pids), timeout=10)
+    finally:
+        proc.kill()
+
+
+def test_rerun_recording_collects_what_every_process_logged(tmp_path):
+    from rerun.chunk import RrdReader
+
+    graph = (ServiceSpec("router", "router"), ServiceSpec("viewer", "viewer"),
+             ServiceSpec("recorder", "recorder", depends_on=("viewer",)))
+    opts = LaunchOptions(run_id="rr", runs_root=tmp_path, zenoh_port=free_port(), rerun_port=free_port(),
+                         web_port=free_port(), rerun=True)
+    la = Launcher(opts, graph)
+    try:
+        la.up()
+        script = textwrap.dedent("""
+            import sys, numpy as np, rerun as rr
+            from shared import viz
+            assert viz.init(sys.argv[1]) == "grpc"
+            for i in range(5):
+                viz.log_data(f"{sys.argv[1]}/points", rr.Points3D(np.random.rand(4, 3)), sim_time=i * 0.1)
+        """)
+        env = la.environment(la.children["viewer"].spec)
+        for process in ("alpha", "beta"):
+            subprocess.run([sys.executable, "-c", script, process], env=env, cwd=ROOT, check=True, timeout=60)
+        time.sleep(1.0)
+    finally:
+        la.down()
+    path = tmp_path / "rr" / "recording.rrd"
+    summary = RrdReader(path).stream().collect().summary()
+    assert "/alpha/points" in summary and "/beta/points" in summary

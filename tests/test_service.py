@@ -1,0 +1,62 @@
+"""Service base (health, lifecycle) and configuration loading."""
+
+import dataclasses
+import json
+import time
+
+import pytest
+
+from shared import __version__
+from shared.config import load_config
+from shared.service import Service
+
+
+class Probe(Service):
+    name = "probe"
+
+    def setup(self):
+        self.bus.queryable(self.keys.key("probe/x"), lambda r: {"x": 1})
+
+    def health_details(self):
+        return {"frames": 3}
+
+
+def test_health_reports_state_and_details(bus, make_bus):
+    svc = Probe(make_bus())
+    svc.start()
+    time.sleep(0.2)
+    h = bus.query(bus.keys.health("probe"))
+    assert h["name"] == "probe" and h["state"] == "ready" and h["version"] == __version__
+    assert h["frames"] == 3 and h["last_error"] is None and h["uptime_s"] >= 0
+    assert "probe" in bus.alive_services()
+    svc.record_error("camera stalled")
+    assert bus.query(bus.keys.health("probe"))["last_error"] == "camera stalled"
+
+
+@dataclasses.dataclass
+class SimSettings:
+    mode: str = "realtime"
+    camera_hz: float = 15.0
+    width: int = 640
+    publish_depth: bool = True
+    cameras: list = dataclasses.field(default_factory=lambda: ["left", "right"])
+
+
+def test_config_defaults_file_then_environment(tmp_path):
+    assert load_config("sim", SimSettings, env={}) == SimSettings()
+    path = tmp_path / "ofa.json"
+    path.write_text(json.dumps({"sim": {"mode": "lockstep", "width": 1280}, "robot": {"rate": 5}}))
+    cfg = load_config("sim", SimSettings, env={"OFA_CONFIG": str(path), "OFA_SIM_CAMERA_HZ": "30",
+                                                  "OFA_SIM_PUBLISH_DEPTH": "off", "OFA_SIM_CAMERAS": '["left"]'})
+    assert cfg == SimSettings(mode="lockstep", camera_hz=30.0, width=1280, publish_depth=False, cameras=["left"])
+
+
+def test_config_errors_are_clear(tmp_path):
+    with pytest.raises(ValueError, match="OFA_SIM_WIDTH='wide'"):
+        load_config("sim", SimSettings, env={"OFA_SIM_WIDTH": "wide"})
+    with pytest.raises(ValueError, match="OFA_SIM_PUBLISH_DEPTH"):
+        load_config("sim", SimSettings, env={"OFA_SIM_PUBLISH_DEPTH": "maybe"})
+    path = tmp_path / "ofa.json"
+    path.write_text(json.dumps({"sim": {"colour": "red"}}))
+    with pytest.raises(ValueError, match="unknown sim settings \\['colour'\\]"):
+        load_config("sim", SimSettings, env={"OFA_CONFIG": str(path)})
