@@ -23,6 +23,7 @@ from functools import cache, cached_property
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import ConvexHull
 
 from .mesh import Mesh, read_obj, sample_surface
 
@@ -113,9 +114,17 @@ class CatalogObject:
         return read_obj(self.mesh_path)
 
     @cached_property
+    def footprint(self) -> np.ndarray:
+        """(n, 2) convex outline of the model seen from above, counter-clockwise, mesh frame."""
+        xy = self.mesh.vertices[:, :2]
+        outline = xy[ConvexHull(xy).vertices]
+        outline.flags.writeable = False
+        return outline
+
+    @property
     def footprint_radius(self) -> float:
-        """Radius about the z axis of the frame that encloses the model (for placement)."""
-        return float(np.linalg.norm(self.mesh.vertices[:, :2], axis=1).max())
+        """Radius of the circle about the frame's z axis that encloses the footprint."""
+        return float(np.linalg.norm(self.footprint, axis=1).max())
 
     def sample_points(self, count: int, seed: int = 0) -> np.ndarray:
         """`count` points uniformly on the model surface (mesh frame), reproducible per seed."""

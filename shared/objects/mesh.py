@@ -80,13 +80,27 @@ def convex_hull(points) -> Mesh:
 
 
 def inset_convex(mesh: Mesh, distance: float) -> Mesh:
-    """A convex mesh with every face moved inwards by `distance`."""
+    """A convex mesh with every face plane moved inwards by `distance`."""
     hull = ConvexHull(mesh.vertices)
     halfspaces = hull.equations + np.array([0.0, 0.0, 0.0, distance])
     inside = mesh.vertices.mean(axis=0)
     if (halfspaces[:, :3] @ inside + halfspaces[:, 3]).max() >= 0:
-        raise ValueError(f"a convex piece is thinner than {2 * distance} m")
+        raise ValueError(f"a convex piece is too thin to inset by {distance} m")
     return convex_hull(HalfspaceIntersection(halfspaces, inside).intersections)
+
+
+def simplify_convex(mesh: Mesh, max_vertices: int) -> Mesh:
+    """The hull of at most `max_vertices` of a convex mesh's vertices, spread by farthest-point
+    sampling (physics engines slow down with hulls of many vertices)."""
+    points = mesh.vertices
+    if len(points) <= max_vertices:
+        return mesh
+    chosen = [int(np.argmax(np.linalg.norm(points - points.mean(axis=0), axis=1)))]
+    distance = np.linalg.norm(points - points[chosen[0]], axis=1)
+    while len(chosen) < max_vertices:
+        chosen.append(int(np.argmax(distance)))
+        distance = np.minimum(distance, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    return convex_hull(points[chosen])
 
 
 # --- topology and mass properties ------------------------------------------------------------
