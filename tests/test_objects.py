@@ -49,10 +49,11 @@ def test_generate_reproduces_committed_files(regenerated):
         committed = OBJECTS_DIR / relative
         assert committed.is_file(), f"{relative} is generated but not committed"
         if relative.suffix == ".png":  # encoders may differ; the pixels must not
-            assert np.array_equal(cv2.imread(str(committed)), cv2.imread(str(regenerated / relative)))
+            assert np.array_equal(cv2.imread(str(committed)),
+                                  cv2.imread(str(regenerated / relative)))
         else:
             assert committed.read_bytes() == (regenerated / relative).read_bytes(), \
-                f"{relative} differs from generate.py's output: run python -m shared.objects.generate"
+                f"{relative} is stale: run python -m shared.objects.generate"
 
 
 @pytest.mark.parametrize("name", OBJECTS)
@@ -163,7 +164,8 @@ def test_unknown_names_list_the_known_ones():
 
 
 def test_catalog_validation(tmp_path):
-    text = CATALOG_PATH.read_text().replace('"mass": 0.3, "rgba": [0.72', '"mass": -1, "rgba": [0.72')
+    text = CATALOG_PATH.read_text().replace('"mass": 0.3, "rgba": [0.72',
+                                            '"mass": -1, "rgba": [0.72')
     (tmp_path / "catalog.json").write_text(text)
     with pytest.raises(ValueError, match="'mug': mass must be positive"):
         load_catalog(tmp_path / "catalog.json", check_files=False)

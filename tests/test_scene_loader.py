@@ -109,3 +109,31 @@ def test_lighting_renders_differently(client):
 
     other = make_scene("grasp_cup", "background", 0).lighting
     assert np.abs(render(scene.lighting) - render(other)).mean() > 5
+
+
+@pytest.mark.parametrize("task, height, half_width", [
+    ("grasp_cup", 0.06, 0.037), ("take_mug", 0.05, 0.041), ("hold_scanner", 0.06, 0.018),
+    ("catch_loopy", 0.06, 0.06), ("pinch_toy", 0.012, 0.015), ("grasp_sanitizer", 0.07, 0.034),
+])
+def test_friction_lets_two_pads_lift_the_object(client, task, height, half_width):
+    """Two 4 x 3 cm pads squeezing across y with at most 15 N lift the object 5 cm."""
+    scene = make_scene(task, "in", 0, placement={tasks()[task].object: {"xy": [0.5, -0.2],
+                                                                         "yaw": 0.0}})
+    body = load_scene(client, scene)[scene.target.name]
+    pad_shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.02, 0.005, 0.015],
+                                       physicsClientId=client)
+    pads = []
+    for side in (1, -1):
+        start = np.array([0.5, -0.2 + side * (half_width + 0.02), TABLE.top_z + height])
+        pad = p.createMultiBody(0.2, pad_shape, -1, start, physicsClientId=client)
+        p.changeDynamics(pad, -1, lateralFriction=1.0, physicsClientId=client)
+        pads.append((side, start, p.createConstraint(pad, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0],
+                                                     [0, 0, 0], start, physicsClientId=client)))
+    start_z = object_pose(client, body)[0][2]
+    for step in range(480):
+        lift = np.clip((step - 120) / 120, 0.0, 1.0) * 0.05
+        for side, start, constraint in pads:  # aim 1 cm into the object: squeeze
+            target = start + [0.0, -side * (0.02 + 0.01), lift]
+            p.changeConstraint(constraint, target, maxForce=15.0, physicsClientId=client)
+        p.stepSimulation(physicsClientId=client)
+    assert object_pose(client, body)[0][2] - start_z > 0.045

@@ -37,7 +37,7 @@ def test_the_seven_tasks_of_the_paper():
 def test_task_rectangles(name):
     spec = task_spec(name)
     for rect in (spec.collection, spec.position_test):
-        assert WORK_RECT.contains((rect.x[0], rect.y[0])) and WORK_RECT.contains((rect.x[1], rect.y[1]))
+        assert WORK_RECT.encloses(rect)
     assert not spec.collection.overlaps(spec.position_test)
     width, depth = np.ptp(spec.collection.y), np.ptp(spec.collection.x)
     assert 0.14 - 1e-9 <= depth <= 0.16 and 0.19 <= width <= 0.21  # about 15 x 20 cm
@@ -62,7 +62,8 @@ def test_scene_is_a_pure_function_of_its_arguments():
         assert make_scene("grasp_cup", split, 7) == make_scene("grasp_cup", split, 7)
     seeds = [make_scene("take_mug", "in", s).target for s in range(10)]
     assert len({o.position for o in seeds}) == 10 and len({o.yaw for o in seeds}) == 10
-    assert make_scene("grasp_cup", "in", 1).target != make_scene("grasp_cup", "background", 1).target
+    assert make_scene("grasp_cup", "in", 1).target != \
+        make_scene("grasp_cup", "background", 1).target
 
 
 def test_scene_is_the_same_in_another_process():
@@ -158,7 +159,8 @@ def test_from_json_rejects_bad_input():
 
 
 def test_explicit_placement_overrides_the_draw():
-    scene = make_scene("take_mug", "in", 4, placement={"Coffee Mug": {"xy": [0.5, -0.2], "yaw": 1.0}})
+    scene = make_scene("take_mug", "in", 4,
+                       placement={"Coffee Mug": {"xy": [0.5, -0.2], "yaw": 1.0}})
     assert scene.target.position == (0.5, -0.2, 0.75) and scene.target.yaw == 1.0
     free_yaw = make_scene("take_mug", "in", 4, placement={"mug": {"xy": [0.5, -0.2]}}).target
     assert task_spec("take_mug").yaw_range[0] <= free_yaw.yaw <= task_spec("take_mug").yaw_range[1]

@@ -89,7 +89,8 @@ def mug() -> Model:
     low, high, thickness, reach, width_steps = 0.025, 0.075, 0.010, 0.028, 2
     rings = (low - thickness / 2, low, low + thickness / 2,
              high - thickness / 2, high, high + thickness / 2)
-    profile, rows = container_profile(radius, radius, height, 0.004, 0.008, rings)
+    profile, rows = container_profile(radius, radius, height, wall=0.004, floor=0.008,
+                                      extra_rings=rings)
     sections = cad.lathe(profile, count)
     first = rows["wall"].start + 1                     # row of the lowest handle ring
     hole_rows = [(first, first + 2), (first + 3, first + 5)]
@@ -142,8 +143,10 @@ def sanitizer() -> Model:
     hole = grid[cells[:, 0], cells[:, 1]]
     path = cad.rounded_path([(0.0145, 0, nozzle_z), (0.034, 0, nozzle_z),
                              (0.040, 0, nozzle_z - 0.004)], 0.004, 10)
-    loops = cad.tube_sections(bottle.vertices[hole], path, (0, 1, 0),
-                              lambda u, v, s: cad.superellipse(u * (1 - 0.2 * s), v * (1 - 0.2 * s)))
+    def tapered(u, v, s):  # the spout narrows by a fifth towards its tip
+        return cad.superellipse(u * (1 - 0.2 * s), v * (1 - 0.2 * s))
+
+    loops = cad.tube_sections(bottle.vertices[hole], path, (0, 1, 0), tapered)
     visual, _ = cad.sweep([hole, *loops, path[-1]], base=bottle)
 
     pieces = [convex_hull(np.concatenate([np.atleast_2d(sections[i])
@@ -337,7 +340,8 @@ def urdf_text(obj: CatalogObject, model: Model, urdf_path: Path) -> str:
     <inertial>
       <origin xyz="{_nums(com)}" rpy="{_nums(rpy)}"/>
       <mass value="{_num(obj.mass)}"/>
-      <inertia ixx="{_num(moments[0])}" ixy="0" ixz="0" iyy="{_num(moments[1])}" iyz="0" izz="{_num(moments[2])}"/>
+      <inertia ixx="{_num(moments[0])}" iyy="{_num(moments[1])}" izz="{_num(moments[2])}"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="{mesh.as_posix()}"/></geometry>
@@ -354,7 +358,7 @@ def urdf_text(obj: CatalogObject, model: Model, urdf_path: Path) -> str:
 # --- table textures ---------------------------------------------------------------------------
 
 def _smooth_noise(rng, size: int, cells: int) -> np.ndarray:
-    """Value noise in [0, 1]: a coarse random grid upsampled smoothly (tileable not needed)."""
+    """Value noise in [0, 1]: a coarse random grid upsampled smoothly."""
     coarse = rng.random((cells, cells)).astype(np.float32)
     return cv2.resize(coarse, (size, size), interpolation=cv2.INTER_CUBIC).clip(0, 1)
 

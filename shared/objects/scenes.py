@@ -49,6 +49,10 @@ class Rect:
         return (self.x[0] + margin <= x <= self.x[1] - margin
                 and self.y[0] + margin <= y <= self.y[1] - margin)
 
+    def encloses(self, other: "Rect") -> bool:
+        return (self.x[0] <= other.x[0] and other.x[1] <= self.x[1]
+                and self.y[0] <= other.y[0] and other.y[1] <= self.y[1])
+
     def overlaps(self, other: "Rect") -> bool:
         return (self.x[0] < other.x[1] and other.x[0] < self.x[1]
                 and self.y[0] < other.y[1] and other.y[0] < self.y[1])
@@ -145,7 +149,7 @@ def _task_from_json(name: str, data: dict, catalog: Catalog, hands) -> TaskSpec:
     if not task.instructions:
         problems.append("needs an instruction")
     for label, rect in (("collection", task.collection), ("position_test", task.position_test)):
-        if not (WORK_RECT.contains((rect.x[0], rect.y[0])) and WORK_RECT.contains((rect.x[1], rect.y[1]))):
+        if not WORK_RECT.encloses(rect):
             problems.append(f"{label} rectangle leaves the work area")
     if task.collection.overlaps(task.position_test):
         problems.append("position_test overlaps collection")
@@ -320,7 +324,8 @@ def make_scene(task: str, split: str = "in", seed: int = 0,
     if split == "background":
         count_range = rules.background["distractors"]["count"]
         count = int(rng.integers(count_range[0], count_range[1] + 1))
-        distractors = [str(n) for n in rng.choice(catalog.names("distractor"), count, replace=False)]
+        distractors = [str(name) for name in
+                       rng.choice(catalog.names("distractor"), count, replace=False)]
     unknown = set(fixed) - {spec.object, *distractors}
     if unknown:
         raise ValueError(f"placement names {sorted(unknown)}, which are not in this scene: "

@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0 0 0.015" rpy="0 0 0"/>
       <mass value="0.4"/>
-      <inertia ixx="0.000590641" ixy="0" ixz="0" iyy="0.001109234" iyz="0" izz="0.001640087"/>
+      <inertia ixx="0.000590641" iyy="0.001109234" izz="0.001640087"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/book.obj"/></geometry>

@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0 0 0.028729836" rpy="0 0 0"/>
       <mass value="0.25"/>
-      <inertia ixx="0.000447429" ixy="0" ixz="0" iyy="0.000447429" iyz="0" izz="0.000702411"/>
+      <inertia ixx="0.000447429" iyy="0.000447429" izz="0.000702411"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/bowl.obj"/></geometry>

@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0 0 0.060958261" rpy="0 0 0"/>
       <mass value="0.35"/>
-      <inertia ixx="0.000522126" ixy="0" ixz="0" iyy="0.000522126" iyz="0" izz="0.000188687"/>
+      <inertia ixx="0.000522126" iyy="0.000522126" izz="0.000188687"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/can.obj"/></geometry>

@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0 0 0.03" rpy="0 0 0"/>
       <mass value="0.15"/>
-      <inertia ixx="8.8825e-05" ixy="0" ixz="0" iyy="8.9234e-05" iyz="0" izz="8.8825e-05"/>
+      <inertia ixx="8.8825e-05" iyy="8.9234e-05" izz="8.8825e-05"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/cube.obj"/></geometry>

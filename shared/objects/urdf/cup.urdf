@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0 0 0.041386656" rpy="0 0 0"/>
       <mass value="0.1"/>
-      <inertia ixx="0.00015814" ixy="0" ixz="0" iyy="0.00015814" iyz="0" izz="0.000107231"/>
+      <inertia ixx="0.00015814" iyy="0.00015814" izz="0.000107231"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/cup.obj"/></geometry>

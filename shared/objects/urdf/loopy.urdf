@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0.006451323 5.7e-08 0.095188959" rpy="0 0.087813187 0"/>
       <mass value="0.1"/>
-      <inertia ixx="0.000385455" ixy="0" ixz="0" iyy="0.000371491" iyz="0" izz="0.000177598"/>
+      <inertia ixx="0.000385455" iyy="0.000371491" izz="0.000177598"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/loopy.obj"/></geometry>

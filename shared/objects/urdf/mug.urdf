@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0.005200017 0 0.036677153" rpy="0 -0.770186034 0"/>
       <mass value="0.3"/>
-      <inertia ixx="0.000422485" ixy="0" ixz="0" iyy="0.000530935" iyz="0" izz="0.000464072"/>
+      <inertia ixx="0.000422485" iyy="0.000530935" izz="0.000464072"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/mug.obj"/></geometry>

@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="5.8646e-05 1e-09 0.073578952" rpy="0 0.003539454 0"/>
       <mass value="0.3"/>
-      <inertia ixx="0.000668087" ixy="0" ixz="0" iyy="0.000668581" iyz="0" izz="0.000161753"/>
+      <inertia ixx="0.000668087" iyy="0.000668581" izz="0.000161753"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/sanitizer.obj"/></geometry>

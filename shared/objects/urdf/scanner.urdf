@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0.013055605 1.838e-06 0.103722076" rpy="-2.437e-06 0.275785348 6.6483e-05"/>
       <mass value="0.2"/>
-      <inertia ixx="0.000625614" ixy="0" ixz="0" iyy="0.000764836" iyz="0" izz="0.000212265"/>
+      <inertia ixx="0.000625614" iyy="0.000764836" izz="0.000212265"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/scanner.obj"/></geometry>

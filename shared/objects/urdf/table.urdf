@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0 0 0.526755725" rpy="0 0 0"/>
       <mass value="30"/>
-      <inertia ixx="8.85285218" ixy="0" ixz="0" iyy="3.33211936" iyz="0" izz="8.72073282"/>
+      <inertia ixx="8.85285218" iyy="3.33211936" izz="8.72073282"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/table.obj"/></geometry>

@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0.001752127 0 0.016047973" rpy="0 -0.678781333 0"/>
       <mass value="0.02"/>
-      <inertia ixx="2.029e-06" ixy="0" ixz="0" iyy="3.789e-06" iyz="0" izz="3.342e-06"/>
+      <inertia ixx="2.029e-06" iyy="3.789e-06" izz="3.342e-06"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/toy.obj"/></geometry>

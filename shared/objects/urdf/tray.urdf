@@ -10,7 +10,8 @@
     <inertial>
       <origin xyz="0 0 0.00855555" rpy="0 0 0"/>
       <mass value="0.5"/>
-      <inertia ixx="0.006653667" ixy="0" ixz="0" iyy="0.003654951" iyz="0" izz="0.010216085"/>
+      <inertia ixx="0.006653667" iyy="0.003654951" izz="0.010216085"
+               ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
       <geometry><mesh filename="../meshes/tray.obj"/></geometry>
