@@ -1,4 +1,4 @@
-"""Procedural solid modelling for the object models (numpy only, deterministic).
+"""Procedural solid modelling for the object models (numpy, Qhull for hulls; deterministic).
 
 Three ways to build a closed, outward-wound surface, each producing one manifold shell (no
 interpenetrating parts, so sampled model points all lie on the visible surface):
@@ -7,7 +7,8 @@ interpenetrating parts, so sampled model points all lie on the visible surface):
   cross-sections of a handle) into a tube; an end loop that is a single point closes it with a
   fan. Quads can be left out to open a hole in which another sweep (a handle, a nozzle) starts.
 - `extrude`: a planar silhouette extruded with per-vertex width and chamfered edges.
-- `star_surface`: the outer surface of a signed-distance blob seen from a centre (plush shapes).
+- `star_surface` then `shrink_wrap`: a signed-distance blob (plush shapes), first seen as rays
+  from a centre, then relaxed onto its surface.
 
 Winding rule of `sweep`: a face's normal is (loop direction) × (sweep direction); loops running
 counter-clockwise about +z and sections rising in z give normals that point away from the axis.
