@@ -45,6 +45,9 @@ def regenerated(tmp_path_factory) -> Path:
 def test_generate_reproduces_committed_files(regenerated):
     written = sorted(p.relative_to(regenerated) for p in regenerated.rglob("*") if p.is_file())
     assert written, "generate wrote nothing"
+    committed_models = sorted(p.relative_to(OBJECTS_DIR) for folder in {w.parts[0] for w in written}
+                              for p in (OBJECTS_DIR / folder).rglob("*") if p.is_file())
+    assert committed_models == written, "committed model files that generate.py no longer writes"
     for relative in written:
         committed = OBJECTS_DIR / relative
         assert committed.is_file(), f"{relative} is generated but not committed"
