@@ -53,3 +53,114 @@ class CameraFrame:
     @property
     def height(self) -> int:
         return int(self.rgb.shape[0])
+
+
+@message("joint_state", version=1)
+class JointState:
+    """The sim's (or hardware's) measured joints in the canonical order (24 actuated joints).
+
+    ``tick`` counts physics steps since the last reset; ``stamp`` is sim time in seconds.
+    """
+
+    stamp: float
+    tick: int
+    position: np.ndarray
+    velocity: np.ndarray
+
+    def __post_init__(self):
+        _check_shape("position", self.position, (None,))
+        _check_shape("velocity", self.velocity, self.position.shape)
+
+
+@message("joint_targets", version=1)
+class JointTargets:
+    """Position targets for the canonical joints (robot service → driver), with ``steps`` to
+    advance in lockstep (0 in realtime, where the sim runs by itself)."""
+
+    stamp: float
+    steps: int
+    position: np.ndarray
+
+    def __post_init__(self):
+        _check_shape("position", self.position, (None,))
+        _require(bool(np.all(np.isfinite(self.position))), "joint targets must be finite")
+        _require(self.steps >= 0, f"steps must be >= 0, got {self.steps}")
+
+
+@message("robot_state", version=1)
+class RobotState:
+    """What the robot service publishes: joints plus wrist and palm poses in ``world``.
+
+    Poses are (2, 7) arrays, rows left and right, each position xyz + quaternion xyzw.
+    ``mode`` is idle | executing | servo | holding | estop; ``servo_done`` is the id of the
+    last servo sequence executed to its end (lockstep clients wait for it).
+    """
+
+    stamp: float
+    tick: int
+    mode: str
+    servo_done: int
+    position: np.ndarray
+    velocity: np.ndarray
+    wrist_poses: np.ndarray
+    palm_poses: np.ndarray
+
+    def __post_init__(self):
+        _check_shape("position", self.position, (None,))
+        _check_shape("velocity", self.velocity, self.position.shape)
+        _check_shape("wrist_poses", self.wrist_poses, (2, 7))
+        _check_shape("palm_poses", self.palm_poses, (2, 7))
+
+
+@message("joint_trajectory", version=1)
+class JointTrajectory:
+    """A time-parameterised trajectory over the named joints (a subset of the canonical ones).
+
+    ``time`` (N,) from 0, strictly increasing; ``position``/``velocity`` (N, len(joints)).
+    ``info`` carries the planner's JSON summary (planning time, path length, checks).
+    """
+
+    trajectory_id: str
+    joints: list
+    info: dict
+    time: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+
+    def __post_init__(self):
+        n, k = len(self.time), len(self.joints)
+        _check_shape("time", self.time, (None,))
+        _check_shape("position", self.position, (n, k))
+        _check_shape("velocity", self.velocity, (n, k))
+        _require(n >= 1, "a trajectory needs at least one point")
+        _require(bool(np.all(np.isfinite(self.position)) and np.all(np.isfinite(self.velocity))),
+                 "trajectory values must be finite")
+        _require(bool(np.all(np.diff(self.time) > 0)), "trajectory time must be strictly increasing")
+
+    @property
+    def duration(self) -> float:
+        return float(self.time[-1] - self.time[0])
+
+
+@message("servo_target", version=1)
+class ServoTarget:
+    """Cartesian targets streamed to the robot (policy → robot): a short sequence at ``dt``.
+
+    ``wrist_poses`` (K, 2, 7) rows left/right (xyz + quaternion xyzw, ``world``) and ``hands``
+    (K, 2, 6) finger actuator targets in radians (Inspire order); ``sides`` says which arms
+    move (the other holds). In realtime the robot follows the sequence in time; in lockstep it
+    executes all K steps and then reports ``servo_done = seq``.
+    """
+
+    seq: int
+    stamp: float
+    dt: float
+    sides: list
+    wrist_poses: np.ndarray
+    hands: np.ndarray
+
+    def __post_init__(self):
+        _check_shape("wrist_poses", self.wrist_poses, (None, 2, 7))
+        _check_shape("hands", self.hands, (self.wrist_poses.shape[0], 2, 6))
+        _require(self.dt > 0, f"dt must be > 0, got {self.dt}")
+        _require(set(self.sides) <= {"left", "right"} and len(self.sides) > 0, f"bad sides {self.sides}")
