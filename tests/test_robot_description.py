@@ -247,6 +247,33 @@ def test_pybullet_loads_without_warnings():
     assert "warning" not in err[0].lower() and "error" not in err[0].lower(), err[0]
 
 
+def test_no_two_links_touch_open_or_with_the_fingers_closed():
+    """Self-collision clean: only parent and child links (which PyBullet skips) may touch."""
+    p = pytest.importorskip("pybullet")
+    from shared.robot.kinematics import robot_kinematics
+
+    client = p.connect(p.DIRECT)
+    try:
+        body = p.loadURDF(str(URDF_PATH), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                          physicsClientId=client)
+        joints = [p.getJointInfo(body, i, physicsClientId=client)
+                  for i in range(p.getNumJoints(body, physicsClientId=client))]
+        index = {info[1].decode(): info[0] for info in joints}
+        adjacent = {(info[16], info[0]) for info in joints}
+        links = range(-1, len(joints))
+        for hardware in ([1000] * 5 + [0], [0, 0, 0, 0, 1000, 0]):
+            q = d.initial_configuration()
+            for side in d.SIDES:
+                q[d.hand_slice(side)] = d.hardware_to_radians(hardware)
+            for name, value in robot_kinematics().all_joint_positions(q).items():
+                p.resetJointState(body, index[name], value, physicsClientId=client)
+            touching = [(a, b) for a in links for b in links if a < b and (a, b) not in adjacent
+                        and p.getClosestPoints(body, body, 0.0, a, b, physicsClientId=client)]
+            assert not touching, [(joints[a][12], joints[b][12]) for a, b in touching]
+    finally:
+        p.disconnect(client)
+
+
 def test_rerun_loads_the_urdf_without_error(tmp_path: Path):
     rr = pytest.importorskip("rerun")
     from rerun.urdf import UrdfTree

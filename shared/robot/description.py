@@ -300,7 +300,8 @@ PALM_ROTATION = ((0.0, 0.0, -1.0),
 # Mirror plane of the left hand: z = 0 of `hand_base` (contains the fingers and the palm normal).
 HAND_MIRROR = (1.0, 1.0, -1.0)
 
-# Vendor assembly of the hand on the RM65 flange (exact pi/2, pi): fingers along the flange z.
+# Vendor assembly of the hand on the RM65 flange, link_6 → hand_base (exact pi/2, pi): fingers
+# along the flange z.
 HAND_MOUNT = Origin(rpy=(-HALF_PI, 0.0, math.pi))
 
 

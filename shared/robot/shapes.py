@@ -170,7 +170,8 @@ _ARM_SHAPES: tuple[tuple[Shape, ...], ...] = (
 
 _PALM = (box((0.034, 0.105, 0.078), (0.0015, -0.0775, -0.0035), "hand_dark"),
          cylinder(0.032, 0.025, "y", (0.0, -0.0125, 0.0), "hand_dark"))
-_FINGER_RADIUS = {"thumb": 0.0095, "index": 0.0085, "middle": 0.0085, "ring": 0.0082, "little": 0.0078}
+# Curled fingers converge: these leave adjacent fingertips apart when the hand closes.
+_FINGER_RADIUS = {"thumb": 0.0095, "index": 0.0082, "middle": 0.0082, "ring": 0.0079, "little": 0.0075}
 
 
 def _next_joint_xyz(joint_name: str) -> tuple[float, float, float]:
@@ -230,7 +231,7 @@ def platform_links() -> dict[str, tuple[tuple[Shape, ...], float]]:
         d.TORSO_LINK: ((box((0.18, 0.20, 1.05), (-0.21, 0.0, 0.825), "torso_blue"),
                         box((0.14, 0.42, 0.16), (-0.19, 0.0, 1.17), "torso_blue"),
                         *(_shoulder_plate(side) for side in d.SIDES)), 18.0),
-        d.HEAD_LINK: ((box((0.08, 0.08, 0.10), (-0.16, 0.0, 1.39), "base_grey"),
+        d.HEAD_LINK: ((box((0.08, 0.08, 0.08), (-0.16, 0.0, 1.395), "base_grey"),   # clear of the torso
                        box((0.13, 0.20, 0.12), (-0.135, 0.0, 1.50), "arm_white")), 2.0),
     }
 def camera_shapes() -> tuple[Shape, ...]:

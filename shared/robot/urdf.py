@@ -133,8 +133,10 @@ def _arm(side: str) -> list[str]:
 
 def _hand(side: str) -> list[str]:
     base, masses = d.hand_base_frame(side), shapes.hand_link_masses()
+    # On link_6 itself rather than on the wrist frame, so that hand and flange are parent and
+    # child, whose contact PyBullet's self-collision skips.
     lines = [*_link(base, shapes.hand_base_shapes(side), masses[""]),
-             *_fixed_joint(d.wrist_frame(side), base, d.HAND_MOUNT)]
+             *_fixed_joint(d.arm_link_name(side, d.ARM_DOF), base, d.HAND_MOUNT)]
     for joint in d.hand_joints(side):
         name = f"{side}_{joint.name}"
         parent = base if not joint.parent else d.hand_link_name(f"{side}_{joint.parent}")

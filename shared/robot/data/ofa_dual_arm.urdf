@@ -67,13 +67,13 @@
   </joint>
   <link name="head">
     <inertial>
-      <origin xyz="-0.139255319 0.0 1.481276596" rpy="0.0 0.0 0.0"/>
+      <origin xyz="-0.138524229 0.0 1.485198238" rpy="0.0 0.0 0.0"/>
       <mass value="2.0"/>
-      <inertia ixx="0.0114067" ixy="0" ixz="-0.000776822" iyy="0.00838854" iyz="0" izz="0.00840882"/>
+      <inertia ixx="0.0107595" ixy="0" ixz="-0.000635759" iyy="0.00760357" iyz="0" izz="0.00859858"/>
     </inertial>
     <visual>
-      <origin xyz="-0.16 0.0 1.39" rpy="0.0 0.0 0.0"/>
-      <geometry><box size="0.08 0.08 0.1"/></geometry>
+      <origin xyz="-0.16 0.0 1.395" rpy="0.0 0.0 0.0"/>
+      <geometry><box size="0.08 0.08 0.08"/></geometry>
       <material name="base_grey"><color rgba="0.28 0.28 0.3 1.0"/></material>
     </visual>
     <visual>
@@ -82,8 +82,8 @@
       <material name="arm_white"><color rgba="0.9 0.9 0.92 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.16 0.0 1.39" rpy="0.0 0.0 0.0"/>
-      <geometry><box size="0.08 0.08 0.1"/></geometry>
+      <origin xyz="-0.16 0.0 1.395" rpy="0.0 0.0 0.0"/>
+      <geometry><box size="0.08 0.08 0.08"/></geometry>
     </collision>
     <collision>
       <origin xyz="-0.135 0.0 1.5" rpy="0.0 0.0 0.0"/>
@@ -351,8 +351,8 @@
   <link name="left_hand_base">
     <inertial>
       <origin xyz="0.001163855 -0.062933736 0.002715663" rpy="0.0 0.0 0.0"/>
-      <mass value="0.423318791"/>
-      <inertia ixx="0.000809405" ixy="7.17653e-06" ixz="-3.86429e-07" iyy="0.000247805" iyz="1.67452e-05" izz="0.000673784"/>
+      <mass value="0.427625496"/>
+      <inertia ixx="0.00081764" ixy="7.24955e-06" ixz="-3.9036e-07" iyy="0.000250326" iyz="1.69156e-05" izz="0.000680638"/>
     </inertial>
     <visual>
       <origin xyz="0.0015 -0.0775 0.0035" rpy="0.0 0.0 0.0"/>
@@ -374,15 +374,15 @@
     </collision>
   </link>
   <joint name="left_hand_base_joint" type="fixed">
-    <parent link="left_wrist"/>
+    <parent link="left_link_6"/>
     <child link="left_hand_base"/>
     <origin xyz="0.0 0.0 0.0" rpy="-1.570796327 0.0 3.141592654"/>
   </joint>
   <link name="left_thumb_rotation_link">
     <inertial>
       <origin xyz="-0.0044 0.0054 0.0046" rpy="0.0 0.0 0.0"/>
-      <mass value="0.006576263"/>
-      <inertia ixx="3.18291e-07" ixy="4.94743e-39" ixz="4.94743e-39" iyy="3.18291e-07" iyz="-4.94743e-39" izz="3.18291e-07"/>
+      <mass value="0.006643168"/>
+      <inertia ixx="3.21529e-07" ixy="0" ixz="0" iyy="3.21529e-07" iyz="0" izz="3.21529e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0044 0.0054 0.0046" rpy="0.0 0.0 0.0"/>
@@ -404,8 +404,8 @@
   <link name="left_thumb_bend_link">
     <inertial>
       <origin xyz="0.022035 0.0172765 0.0004" rpy="0.0 0.0 0.0"/>
-      <mass value="0.018730402"/>
-      <inertia ixx="2.5488e-06" ixy="-2.17165e-06" ixz="-5.02799e-08" iyy="3.61592e-06" iyz="-3.94219e-08" izz="5.31769e-06"/>
+      <mass value="0.018920959"/>
+      <inertia ixx="2.57473e-06" ixy="-2.19375e-06" ixz="-5.07915e-08" iyy="3.65271e-06" iyz="-3.9823e-08" izz="5.37179e-06"/>
     </inertial>
     <visual>
       <origin xyz="0.022035 0.0172765 0.0004" rpy="3.141592654 -1.556511754 -2.476654444"/>
@@ -427,8 +427,8 @@
   <link name="left_thumb_intermediate_link">
     <inertial>
       <origin xyz="0.010124 0.005078 0.0006" rpy="0.0 0.0 0.0"/>
-      <mass value="0.007586301"/>
-      <inertia ixx="3.7366e-07" ixy="-6.15991e-08" ixz="-7.27835e-09" iyy="4.65573e-07" iyz="-3.65068e-09" izz="4.96039e-07"/>
+      <mass value="0.007663482"/>
+      <inertia ixx="3.77462e-07" ixy="-6.22258e-08" ixz="-7.3524e-09" iyy="4.7031e-07" iyz="-3.68782e-09" izz="5.01085e-07"/>
     </inertial>
     <visual>
       <origin xyz="0.010124 0.005078 0.0006" rpy="3.141592654 -1.517871001 -2.676681522"/>
@@ -451,8 +451,8 @@
   <link name="left_thumb_distal_link">
     <inertial>
       <origin xyz="0.009258838 0.006417017 0.00275015" rpy="0.0 0.0 0.0"/>
-      <mass value="0.008543896"/>
-      <inertia ixx="3.71523e-07" ixy="-6.47918e-08" ixz="-2.77679e-08" iyy="4.20103e-07" iyz="-1.92451e-08" izz="4.56761e-07"/>
+      <mass value="0.008630819"/>
+      <inertia ixx="3.75303e-07" ixy="-6.5451e-08" ixz="-2.80504e-08" iyy="4.24377e-07" iyz="-1.94409e-08" izz="4.61408e-07"/>
     </inertial>
     <visual>
       <origin xyz="0.006496994 0.004502867 0.0019298" rpy="3.141592654 -1.331351413 -2.535533322"/>
@@ -484,17 +484,17 @@
   <link name="left_index_link">
     <inertial>
       <origin xyz="-0.0013069 0.016013 0.0005" rpy="0.0 0.0 0.0"/>
-      <mass value="0.008607059"/>
-      <inertia ixx="8.92873e-07" ixy="4.7449e-08" ixz="1.48158e-09" iyy="3.15369e-07" iyz="-1.81533e-08" izz="8.96179e-07"/>
+      <mass value="0.008091717"/>
+      <inertia ixx="8.29211e-07" ixy="4.54289e-08" ixz="1.4185e-09" iyy="2.76294e-07" iyz="-1.73804e-08" izz="8.32376e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0013069 0.016013 0.0005" rpy="3.141592654 -1.539685215 -1.48936188"/>
-      <geometry><cylinder radius="0.0085" length="0.032148042"/></geometry>
+      <geometry><cylinder radius="0.0082" length="0.032148042"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
       <origin xyz="-0.0013069 0.016013 0.0005" rpy="3.141592654 -1.539685215 -1.48936188"/>
-      <geometry><cylinder radius="0.0085" length="0.032148042"/></geometry>
+      <geometry><cylinder radius="0.0082" length="0.032148042"/></geometry>
     </collision>
   </link>
   <joint name="left_index" type="revolute">
@@ -506,27 +506,27 @@
   </joint>
   <link name="left_index_intermediate_link">
     <inertial>
-      <origin xyz="-0.000402433 0.022636845 0.002515205" rpy="0.0 0.0 0.0"/>
-      <mass value="0.011592268"/>
-      <inertia ixx="1.94961e-06" ixy="2.7898e-08" ixz="3.09978e-09" iyy="3.80847e-07" iyz="-1.74362e-07" izz="1.93073e-06"/>
+      <origin xyz="-0.000403034 0.022670676 0.002518964" rpy="0.0 0.0 0.0"/>
+      <mass value="0.010876608"/>
+      <inertia ixx="1.83314e-06" ixy="2.66477e-08" ixz="2.96086e-09" iyy="3.3468e-07" iyz="-1.66548e-07" izz="1.81511e-06"/>
     </inertial>
     <visual>
-      <origin xyz="-0.000328672 0.018487821 0.002054202" rpy="3.141592654 -1.460156446 -1.553020422"/>
-      <geometry><cylinder radius="0.008075" length="0.037208993"/></geometry>
+      <origin xyz="-0.00033119 0.018629427 0.002069936" rpy="3.141592654 -1.460156446 -1.553020422"/>
+      <geometry><cylinder radius="0.00779" length="0.037493993"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <visual>
-      <origin xyz="-0.000657345 0.036975641 0.004108405" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.008075"/></geometry>
+      <origin xyz="-0.00066238 0.037258854 0.004139873" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.00779"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.000328672 0.018487821 0.002054202" rpy="3.141592654 -1.460156446 -1.553020422"/>
-      <geometry><cylinder radius="0.008075" length="0.037208993"/></geometry>
+      <origin xyz="-0.00033119 0.018629427 0.002069936" rpy="3.141592654 -1.460156446 -1.553020422"/>
+      <geometry><cylinder radius="0.00779" length="0.037493993"/></geometry>
     </collision>
     <collision>
-      <origin xyz="-0.000657345 0.036975641 0.004108405" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.008075"/></geometry>
+      <origin xyz="-0.00066238 0.037258854 0.004139873" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.00779"/></geometry>
     </collision>
   </link>
   <joint name="left_index_intermediate" type="revolute">
@@ -540,17 +540,17 @@
   <link name="left_middle_link">
     <inertial>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="0.0 0.0 0.0"/>
-      <mass value="0.00860633"/>
-      <inertia ixx="8.9328e-07" ixy="4.35812e-08" ixz="1.36021e-09" iyy="3.14735e-07" iyz="-1.81588e-08" izz="8.95977e-07"/>
+      <mass value="0.008091031"/>
+      <inertia ixx="8.29605e-07" ixy="4.17259e-08" ixz="1.30231e-09" iyy="2.75689e-07" iyz="-1.73858e-08" izz="8.32187e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="-3.141592654 -1.53968258 -1.496029589"/>
-      <geometry><cylinder radius="0.0085" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0082" length="0.03214532"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="-3.141592654 -1.53968258 -1.496029589"/>
-      <geometry><cylinder radius="0.0085" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0082" length="0.03214532"/></geometry>
     </collision>
   </link>
   <joint name="left_middle" type="revolute">
@@ -562,27 +562,27 @@
   </joint>
   <link name="left_middle_intermediate_link">
     <inertial>
-      <origin xyz="-0.000504319 0.024207332 0.002521597" rpy="0.0 0.0 0.0"/>
-      <mass value="0.012313789"/>
-      <inertia ixx="2.36174e-06" ixy="4.07504e-08" ixz="4.24483e-09" iyy="4.06574e-07" iyz="-2.03752e-07" izz="2.34137e-06"/>
+      <origin xyz="-0.000504928 0.024236557 0.002524641" rpy="0.0 0.0 0.0"/>
+      <mass value="0.011554928"/>
+      <inertia ixx="2.22084e-06" ixy="3.88402e-08" ixz="4.04585e-09" iyy="3.57321e-07" iyz="-1.94201e-07" izz="2.20142e-06"/>
     </inertial>
     <visual>
-      <origin xyz="-0.000416356 0.01998509 0.00208178" rpy="3.141592654 -1.467026342 -1.549966007"/>
-      <geometry><cylinder radius="0.008075" length="0.040195074"/></geometry>
+      <origin xyz="-0.000419308 0.020126793 0.002096541" rpy="3.141592654 -1.467026342 -1.549966007"/>
+      <geometry><cylinder radius="0.00779" length="0.040480074"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <visual>
-      <origin xyz="-0.000832712 0.03997018 0.00416356" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.008075"/></geometry>
+      <origin xyz="-0.000838616 0.040253585 0.004193082" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.00779"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.000416356 0.01998509 0.00208178" rpy="3.141592654 -1.467026342 -1.549966007"/>
-      <geometry><cylinder radius="0.008075" length="0.040195074"/></geometry>
+      <origin xyz="-0.000419308 0.020126793 0.002096541" rpy="3.141592654 -1.467026342 -1.549966007"/>
+      <geometry><cylinder radius="0.00779" length="0.040480074"/></geometry>
     </collision>
     <collision>
-      <origin xyz="-0.000832712 0.03997018 0.00416356" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.008075"/></geometry>
+      <origin xyz="-0.000838616 0.040253585 0.004193082" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.00779"/></geometry>
     </collision>
   </link>
   <joint name="left_middle_intermediate" type="revolute">
@@ -596,17 +596,17 @@
   <link name="left_ring_link">
     <inertial>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="0.0 0.0 0.0"/>
-      <mass value="0.008009545"/>
-      <inertia ixx="8.21249e-07" ixy="4.13057e-08" ixz="1.28919e-09" iyy="2.72912e-07" iyz="-1.72107e-08" izz="8.23806e-07"/>
+      <mass value="0.007509835"/>
+      <inertia ixx="7.60893e-07" ixy="3.94035e-08" ixz="1.22982e-09" iyy="2.37808e-07" iyz="-1.64181e-08" izz="7.63333e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="-3.141592654 -1.53968258 -1.496029589"/>
-      <geometry><cylinder radius="0.0082" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0079" length="0.03214532"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="-3.141592654 -1.53968258 -1.496029589"/>
-      <geometry><cylinder radius="0.0082" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0079" length="0.03214532"/></geometry>
     </collision>
   </link>
   <joint name="left_ring" type="revolute">
@@ -618,27 +618,27 @@
   </joint>
   <link name="left_ring_intermediate_link">
     <inertial>
-      <origin xyz="-0.000403034 0.022670676 0.002518964" rpy="0.0 0.0 0.0"/>
-      <mass value="0.010767067"/>
-      <inertia ixx="1.81468e-06" ixy="2.63794e-08" ixz="2.93104e-09" iyy="3.31309e-07" iyz="-1.64871e-07" izz="1.79683e-06"/>
+      <origin xyz="-0.000403588 0.022701825 0.002522425" rpy="0.0 0.0 0.0"/>
+      <mass value="0.010075287"/>
+      <inertia ixx="1.70182e-06" ixy="2.51114e-08" ixz="2.79016e-09" iyy="2.89747e-07" iyz="-1.56946e-07" izz="1.68482e-06"/>
     </inertial>
     <visual>
-      <origin xyz="-0.00033119 0.018629427 0.002069936" rpy="3.141592654 -1.460156446 -1.553020422"/>
-      <geometry><cylinder radius="0.00779" length="0.037493993"/></geometry>
+      <origin xyz="-0.000333707 0.018771033 0.00208567" rpy="3.141592654 -1.460156446 -1.553020422"/>
+      <geometry><cylinder radius="0.007505" length="0.037778993"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <visual>
-      <origin xyz="-0.00066238 0.037258854 0.004139873" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.00779"/></geometry>
+      <origin xyz="-0.000667415 0.037542067 0.004171341" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.007505"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.00033119 0.018629427 0.002069936" rpy="3.141592654 -1.460156446 -1.553020422"/>
-      <geometry><cylinder radius="0.00779" length="0.037493993"/></geometry>
+      <origin xyz="-0.000333707 0.018771033 0.00208567" rpy="3.141592654 -1.460156446 -1.553020422"/>
+      <geometry><cylinder radius="0.007505" length="0.037778993"/></geometry>
     </collision>
     <collision>
-      <origin xyz="-0.00066238 0.037258854 0.004139873" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.00779"/></geometry>
+      <origin xyz="-0.000667415 0.037542067 0.004171341" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.007505"/></geometry>
     </collision>
   </link>
   <joint name="left_ring_intermediate" type="revolute">
@@ -652,17 +652,17 @@
   <link name="left_little_link">
     <inertial>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="0.0 0.0 0.0"/>
-      <mass value="0.007247185"/>
-      <inertia ixx="7.31422e-07" ixy="3.82371e-08" ixz="1.19342e-09" iyy="2.23821e-07" iyz="-1.59321e-08" izz="7.33788e-07"/>
+      <mass value="0.006768598"/>
+      <inertia ixx="6.7531e-07" ixy="3.629e-08" ixz="1.13265e-09" iyy="1.93557e-07" iyz="-1.51208e-08" izz="6.77556e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="-3.141592654 -1.53968258 -1.496029589"/>
-      <geometry><cylinder radius="0.0078" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0075" length="0.03214532"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
       <origin xyz="-0.0012 0.01602 0.0005" rpy="-3.141592654 -1.53968258 -1.496029589"/>
-      <geometry><cylinder radius="0.0078" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0075" length="0.03214532"/></geometry>
     </collision>
   </link>
   <joint name="left_little" type="revolute">
@@ -674,27 +674,27 @@
   </joint>
   <link name="left_little_intermediate_link">
     <inertial>
-      <origin xyz="-0.000400196 0.018509062 0.002501225" rpy="0.0 0.0 0.0"/>
-      <mass value="0.008101104"/>
-      <inertia ixx="9.20863e-07" ixy="1.50653e-08" ixz="2.03585e-09" iyy="2.2442e-07" iyz="-9.4158e-08" izz="9.08465e-07"/>
+      <origin xyz="-0.000401101 0.018550944 0.002506884" rpy="0.0 0.0 0.0"/>
+      <mass value="0.007548073"/>
+      <inertia ixx="8.59866e-07" ixy="1.43846e-08" ixz="1.94387e-09" iyy="1.94887e-07" iyz="-8.9904e-08" izz="8.48027e-07"/>
     </inertial>
     <visual>
-      <origin xyz="-0.000320632 0.014829216 0.002003948" rpy="3.141592654 -1.436505895 -1.549178074"/>
-      <geometry><cylinder radius="0.00741" length="0.029934879"/></geometry>
+      <origin xyz="-0.000323684 0.0149704 0.002023027" rpy="3.141592654 -1.436505895 -1.549178074"/>
+      <geometry><cylinder radius="0.007125" length="0.030219879"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <visual>
-      <origin xyz="-0.000641263 0.029658431 0.004007896" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.00741"/></geometry>
+      <origin xyz="-0.000647369 0.029940799 0.004046054" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.007125"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.000320632 0.014829216 0.002003948" rpy="3.141592654 -1.436505895 -1.549178074"/>
-      <geometry><cylinder radius="0.00741" length="0.029934879"/></geometry>
+      <origin xyz="-0.000323684 0.0149704 0.002023027" rpy="3.141592654 -1.436505895 -1.549178074"/>
+      <geometry><cylinder radius="0.007125" length="0.030219879"/></geometry>
     </collision>
     <collision>
-      <origin xyz="-0.000641263 0.029658431 0.004007896" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.00741"/></geometry>
+      <origin xyz="-0.000647369 0.029940799 0.004046054" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.007125"/></geometry>
     </collision>
   </link>
   <joint name="left_little_intermediate" type="revolute">
@@ -978,8 +978,8 @@
   <link name="right_hand_base">
     <inertial>
       <origin xyz="0.001163855 -0.062933736 -0.002715663" rpy="0.0 0.0 0.0"/>
-      <mass value="0.423318791"/>
-      <inertia ixx="0.000809405" ixy="7.17653e-06" ixz="3.86429e-07" iyy="0.000247805" iyz="-1.67452e-05" izz="0.000673784"/>
+      <mass value="0.427625496"/>
+      <inertia ixx="0.00081764" ixy="7.24955e-06" ixz="3.9036e-07" iyy="0.000250326" iyz="-1.69156e-05" izz="0.000680638"/>
     </inertial>
     <visual>
       <origin xyz="0.0015 -0.0775 -0.0035" rpy="0.0 0.0 0.0"/>
@@ -1001,15 +1001,15 @@
     </collision>
   </link>
   <joint name="right_hand_base_joint" type="fixed">
-    <parent link="right_wrist"/>
+    <parent link="right_link_6"/>
     <child link="right_hand_base"/>
     <origin xyz="0.0 0.0 0.0" rpy="-1.570796327 0.0 3.141592654"/>
   </joint>
   <link name="right_thumb_rotation_link">
     <inertial>
       <origin xyz="-0.0044 0.0054 -0.0046" rpy="0.0 0.0 0.0"/>
-      <mass value="0.006576263"/>
-      <inertia ixx="3.18291e-07" ixy="4.94743e-39" ixz="-4.94743e-39" iyy="3.18291e-07" iyz="4.94743e-39" izz="3.18291e-07"/>
+      <mass value="0.006643168"/>
+      <inertia ixx="3.21529e-07" ixy="0" ixz="0" iyy="3.21529e-07" iyz="0" izz="3.21529e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0044 0.0054 -0.0046" rpy="0.0 0.0 0.0"/>
@@ -1031,8 +1031,8 @@
   <link name="right_thumb_bend_link">
     <inertial>
       <origin xyz="0.022035 0.0172765 -0.0004" rpy="0.0 0.0 0.0"/>
-      <mass value="0.018730402"/>
-      <inertia ixx="2.5488e-06" ixy="-2.17165e-06" ixz="5.02799e-08" iyy="3.61592e-06" iyz="3.94219e-08" izz="5.31769e-06"/>
+      <mass value="0.018920959"/>
+      <inertia ixx="2.57473e-06" ixy="-2.19375e-06" ixz="5.07915e-08" iyy="3.65271e-06" iyz="3.9823e-08" izz="5.37179e-06"/>
     </inertial>
     <visual>
       <origin xyz="0.022035 0.0172765 -0.0004" rpy="0.0 1.585080899 0.66493821"/>
@@ -1054,8 +1054,8 @@
   <link name="right_thumb_intermediate_link">
     <inertial>
       <origin xyz="0.010124 0.005078 -0.0006" rpy="0.0 0.0 0.0"/>
-      <mass value="0.007586301"/>
-      <inertia ixx="3.7366e-07" ixy="-6.15991e-08" ixz="7.27835e-09" iyy="4.65573e-07" iyz="3.65068e-09" izz="4.96039e-07"/>
+      <mass value="0.007663482"/>
+      <inertia ixx="3.77462e-07" ixy="-6.22258e-08" ixz="7.3524e-09" iyy="4.7031e-07" iyz="3.68782e-09" izz="5.01085e-07"/>
     </inertial>
     <visual>
       <origin xyz="0.010124 0.005078 -0.0006" rpy="0.0 1.623721652 0.464911132"/>
@@ -1078,8 +1078,8 @@
   <link name="right_thumb_distal_link">
     <inertial>
       <origin xyz="0.009258838 0.006417017 -0.00275015" rpy="0.0 0.0 0.0"/>
-      <mass value="0.008543896"/>
-      <inertia ixx="3.71523e-07" ixy="-6.47918e-08" ixz="2.77679e-08" iyy="4.20103e-07" iyz="1.92451e-08" izz="4.56761e-07"/>
+      <mass value="0.008630819"/>
+      <inertia ixx="3.75303e-07" ixy="-6.5451e-08" ixz="2.80504e-08" iyy="4.24377e-07" iyz="1.94409e-08" izz="4.61408e-07"/>
     </inertial>
     <visual>
       <origin xyz="0.006496994 0.004502867 -0.0019298" rpy="0.0 1.81024124 0.606059332"/>
@@ -1111,17 +1111,17 @@
   <link name="right_index_link">
     <inertial>
       <origin xyz="-0.0013069 0.016013 -0.0005" rpy="0.0 0.0 0.0"/>
-      <mass value="0.008607059"/>
-      <inertia ixx="8.92873e-07" ixy="4.7449e-08" ixz="-1.48158e-09" iyy="3.15369e-07" iyz="1.81533e-08" izz="8.96179e-07"/>
+      <mass value="0.008091717"/>
+      <inertia ixx="8.29211e-07" ixy="4.54289e-08" ixz="-1.4185e-09" iyy="2.76294e-07" iyz="1.73804e-08" izz="8.32376e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0013069 0.016013 -0.0005" rpy="0.0 1.601907438 1.652230773"/>
-      <geometry><cylinder radius="0.0085" length="0.032148042"/></geometry>
+      <geometry><cylinder radius="0.0082" length="0.032148042"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
       <origin xyz="-0.0013069 0.016013 -0.0005" rpy="0.0 1.601907438 1.652230773"/>
-      <geometry><cylinder radius="0.0085" length="0.032148042"/></geometry>
+      <geometry><cylinder radius="0.0082" length="0.032148042"/></geometry>
     </collision>
   </link>
   <joint name="right_index" type="revolute">
@@ -1133,27 +1133,27 @@
   </joint>
   <link name="right_index_intermediate_link">
     <inertial>
-      <origin xyz="-0.000402433 0.022636845 -0.002515205" rpy="0.0 0.0 0.0"/>
-      <mass value="0.011592268"/>
-      <inertia ixx="1.94961e-06" ixy="2.7898e-08" ixz="-3.09978e-09" iyy="3.80847e-07" iyz="1.74362e-07" izz="1.93073e-06"/>
+      <origin xyz="-0.000403034 0.022670676 -0.002518964" rpy="0.0 0.0 0.0"/>
+      <mass value="0.010876608"/>
+      <inertia ixx="1.83314e-06" ixy="2.66477e-08" ixz="-2.96086e-09" iyy="3.3468e-07" iyz="1.66548e-07" izz="1.81511e-06"/>
     </inertial>
     <visual>
-      <origin xyz="-0.000328672 0.018487821 -0.002054202" rpy="0.0 1.681436208 1.588572232"/>
-      <geometry><cylinder radius="0.008075" length="0.037208993"/></geometry>
+      <origin xyz="-0.00033119 0.018629427 -0.002069936" rpy="0.0 1.681436208 1.588572232"/>
+      <geometry><cylinder radius="0.00779" length="0.037493993"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <visual>
-      <origin xyz="-0.000657345 0.036975641 -0.004108405" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.008075"/></geometry>
+      <origin xyz="-0.00066238 0.037258854 -0.004139873" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.00779"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.000328672 0.018487821 -0.002054202" rpy="0.0 1.681436208 1.588572232"/>
-      <geometry><cylinder radius="0.008075" length="0.037208993"/></geometry>
+      <origin xyz="-0.00033119 0.018629427 -0.002069936" rpy="0.0 1.681436208 1.588572232"/>
+      <geometry><cylinder radius="0.00779" length="0.037493993"/></geometry>
     </collision>
     <collision>
-      <origin xyz="-0.000657345 0.036975641 -0.004108405" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.008075"/></geometry>
+      <origin xyz="-0.00066238 0.037258854 -0.004139873" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.00779"/></geometry>
     </collision>
   </link>
   <joint name="right_index_intermediate" type="revolute">
@@ -1167,17 +1167,17 @@
   <link name="right_middle_link">
     <inertial>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 0.0 0.0"/>
-      <mass value="0.00860633"/>
-      <inertia ixx="8.9328e-07" ixy="4.35812e-08" ixz="-1.36021e-09" iyy="3.14735e-07" iyz="1.81588e-08" izz="8.95977e-07"/>
+      <mass value="0.008091031"/>
+      <inertia ixx="8.29605e-07" ixy="4.17259e-08" ixz="-1.30231e-09" iyy="2.75689e-07" iyz="1.73858e-08" izz="8.32187e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 1.601910074 1.645563065"/>
-      <geometry><cylinder radius="0.0085" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0082" length="0.03214532"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 1.601910074 1.645563065"/>
-      <geometry><cylinder radius="0.0085" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0082" length="0.03214532"/></geometry>
     </collision>
   </link>
   <joint name="right_middle" type="revolute">
@@ -1189,27 +1189,27 @@
   </joint>
   <link name="right_middle_intermediate_link">
     <inertial>
-      <origin xyz="-0.000504319 0.024207332 -0.002521597" rpy="0.0 0.0 0.0"/>
-      <mass value="0.012313789"/>
-      <inertia ixx="2.36174e-06" ixy="4.07504e-08" ixz="-4.24483e-09" iyy="4.06574e-07" iyz="2.03752e-07" izz="2.34137e-06"/>
+      <origin xyz="-0.000504928 0.024236557 -0.002524641" rpy="0.0 0.0 0.0"/>
+      <mass value="0.011554928"/>
+      <inertia ixx="2.22084e-06" ixy="3.88402e-08" ixz="-4.04585e-09" iyy="3.57321e-07" iyz="1.94201e-07" izz="2.20142e-06"/>
     </inertial>
     <visual>
-      <origin xyz="-0.000416356 0.01998509 -0.00208178" rpy="0.0 1.674566312 1.591626647"/>
-      <geometry><cylinder radius="0.008075" length="0.040195074"/></geometry>
+      <origin xyz="-0.000419308 0.020126793 -0.002096541" rpy="0.0 1.674566312 1.591626647"/>
+      <geometry><cylinder radius="0.00779" length="0.040480074"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <visual>
-      <origin xyz="-0.000832712 0.03997018 -0.00416356" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.008075"/></geometry>
+      <origin xyz="-0.000838616 0.040253585 -0.004193082" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.00779"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.000416356 0.01998509 -0.00208178" rpy="0.0 1.674566312 1.591626647"/>
-      <geometry><cylinder radius="0.008075" length="0.040195074"/></geometry>
+      <origin xyz="-0.000419308 0.020126793 -0.002096541" rpy="0.0 1.674566312 1.591626647"/>
+      <geometry><cylinder radius="0.00779" length="0.040480074"/></geometry>
     </collision>
     <collision>
-      <origin xyz="-0.000832712 0.03997018 -0.00416356" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.008075"/></geometry>
+      <origin xyz="-0.000838616 0.040253585 -0.004193082" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.00779"/></geometry>
     </collision>
   </link>
   <joint name="right_middle_intermediate" type="revolute">
@@ -1223,17 +1223,17 @@
   <link name="right_ring_link">
     <inertial>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 0.0 0.0"/>
-      <mass value="0.008009545"/>
-      <inertia ixx="8.21249e-07" ixy="4.13057e-08" ixz="-1.28919e-09" iyy="2.72912e-07" iyz="1.72107e-08" izz="8.23806e-07"/>
+      <mass value="0.007509835"/>
+      <inertia ixx="7.60893e-07" ixy="3.94035e-08" ixz="-1.22982e-09" iyy="2.37808e-07" iyz="1.64181e-08" izz="7.63333e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 1.601910074 1.645563065"/>
-      <geometry><cylinder radius="0.0082" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0079" length="0.03214532"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 1.601910074 1.645563065"/>
-      <geometry><cylinder radius="0.0082" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0079" length="0.03214532"/></geometry>
     </collision>
   </link>
   <joint name="right_ring" type="revolute">
@@ -1245,27 +1245,27 @@
   </joint>
   <link name="right_ring_intermediate_link">
     <inertial>
-      <origin xyz="-0.000403034 0.022670676 -0.002518964" rpy="0.0 0.0 0.0"/>
-      <mass value="0.010767067"/>
-      <inertia ixx="1.81468e-06" ixy="2.63794e-08" ixz="-2.93104e-09" iyy="3.31309e-07" iyz="1.64871e-07" izz="1.79683e-06"/>
+      <origin xyz="-0.000403588 0.022701825 -0.002522425" rpy="0.0 0.0 0.0"/>
+      <mass value="0.010075287"/>
+      <inertia ixx="1.70182e-06" ixy="2.51114e-08" ixz="-2.79016e-09" iyy="2.89747e-07" iyz="1.56946e-07" izz="1.68482e-06"/>
     </inertial>
     <visual>
-      <origin xyz="-0.00033119 0.018629427 -0.002069936" rpy="0.0 1.681436208 1.588572232"/>
-      <geometry><cylinder radius="0.00779" length="0.037493993"/></geometry>
+      <origin xyz="-0.000333707 0.018771033 -0.00208567" rpy="0.0 1.681436208 1.588572232"/>
+      <geometry><cylinder radius="0.007505" length="0.037778993"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <visual>
-      <origin xyz="-0.00066238 0.037258854 -0.004139873" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.00779"/></geometry>
+      <origin xyz="-0.000667415 0.037542067 -0.004171341" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.007505"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.00033119 0.018629427 -0.002069936" rpy="0.0 1.681436208 1.588572232"/>
-      <geometry><cylinder radius="0.00779" length="0.037493993"/></geometry>
+      <origin xyz="-0.000333707 0.018771033 -0.00208567" rpy="0.0 1.681436208 1.588572232"/>
+      <geometry><cylinder radius="0.007505" length="0.037778993"/></geometry>
     </collision>
     <collision>
-      <origin xyz="-0.00066238 0.037258854 -0.004139873" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.00779"/></geometry>
+      <origin xyz="-0.000667415 0.037542067 -0.004171341" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.007505"/></geometry>
     </collision>
   </link>
   <joint name="right_ring_intermediate" type="revolute">
@@ -1279,17 +1279,17 @@
   <link name="right_little_link">
     <inertial>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 0.0 0.0"/>
-      <mass value="0.007247185"/>
-      <inertia ixx="7.31422e-07" ixy="3.82371e-08" ixz="-1.19342e-09" iyy="2.23821e-07" iyz="1.59321e-08" izz="7.33788e-07"/>
+      <mass value="0.006768598"/>
+      <inertia ixx="6.7531e-07" ixy="3.629e-08" ixz="-1.13265e-09" iyy="1.93557e-07" iyz="1.51208e-08" izz="6.77556e-07"/>
     </inertial>
     <visual>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 1.601910074 1.645563065"/>
-      <geometry><cylinder radius="0.0078" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0075" length="0.03214532"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
       <origin xyz="-0.0012 0.01602 -0.0005" rpy="0.0 1.601910074 1.645563065"/>
-      <geometry><cylinder radius="0.0078" length="0.03214532"/></geometry>
+      <geometry><cylinder radius="0.0075" length="0.03214532"/></geometry>
     </collision>
   </link>
   <joint name="right_little" type="revolute">
@@ -1301,27 +1301,27 @@
   </joint>
   <link name="right_little_intermediate_link">
     <inertial>
-      <origin xyz="-0.000400196 0.018509062 -0.002501225" rpy="0.0 0.0 0.0"/>
-      <mass value="0.008101104"/>
-      <inertia ixx="9.20863e-07" ixy="1.50653e-08" ixz="-2.03585e-09" iyy="2.2442e-07" iyz="9.4158e-08" izz="9.08465e-07"/>
+      <origin xyz="-0.000401101 0.018550944 -0.002506884" rpy="0.0 0.0 0.0"/>
+      <mass value="0.007548073"/>
+      <inertia ixx="8.59866e-07" ixy="1.43846e-08" ixz="-1.94387e-09" iyy="1.94887e-07" iyz="8.9904e-08" izz="8.48027e-07"/>
     </inertial>
     <visual>
-      <origin xyz="-0.000320632 0.014829216 -0.002003948" rpy="0.0 1.705086759 1.59241458"/>
-      <geometry><cylinder radius="0.00741" length="0.029934879"/></geometry>
+      <origin xyz="-0.000323684 0.0149704 -0.002023027" rpy="0.0 1.705086759 1.59241458"/>
+      <geometry><cylinder radius="0.007125" length="0.030219879"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <visual>
-      <origin xyz="-0.000641263 0.029658431 -0.004007896" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.00741"/></geometry>
+      <origin xyz="-0.000647369 0.029940799 -0.004046054" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.007125"/></geometry>
       <material name="finger_grey"><color rgba="0.62 0.63 0.66 1.0"/></material>
     </visual>
     <collision>
-      <origin xyz="-0.000320632 0.014829216 -0.002003948" rpy="0.0 1.705086759 1.59241458"/>
-      <geometry><cylinder radius="0.00741" length="0.029934879"/></geometry>
+      <origin xyz="-0.000323684 0.0149704 -0.002023027" rpy="0.0 1.705086759 1.59241458"/>
+      <geometry><cylinder radius="0.007125" length="0.030219879"/></geometry>
     </collision>
     <collision>
-      <origin xyz="-0.000641263 0.029658431 -0.004007896" rpy="0.0 0.0 0.0"/>
-      <geometry><sphere radius="0.00741"/></geometry>
+      <origin xyz="-0.000647369 0.029940799 -0.004046054" rpy="0.0 0.0 0.0"/>
+      <geometry><sphere radius="0.007125"/></geometry>
     </collision>
   </link>
   <joint name="right_little_intermediate" type="revolute">
