@@ -86,7 +86,8 @@ def test_pinocchio_and_pybullet_agree_on_every_link(kin):
     try:
         body = p.loadURDF(str(URDF_PATH), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
                           physicsClientId=client)
-        joints = [p.getJointInfo(body, i, physicsClientId=client) for i in range(p.getNumJoints(body, physicsClientId=client))]
+        joints = [p.getJointInfo(body, i, physicsClientId=client)
+                  for i in range(p.getNumJoints(body, physicsClientId=client))]
         links = [info[12].decode() for info in joints]
         moving = {info[1].decode(): info[0] for info in joints if info[2] == p.JOINT_REVOLUTE}
         rng = np.random.default_rng(3)
@@ -101,8 +102,9 @@ def test_pinocchio_and_pybullet_agree_on_every_link(kin):
             expected = kin.frame_poses(q, links)
             for name, state in zip(links, states):
                 T = expected[name]
+                R_bullet = rpy_to_matrix(p.getEulerFromQuaternion(state[5]))
                 assert np.linalg.norm(np.subtract(state[4], T[:3, 3])) < 1e-3, name
-                assert rotation_angle(rpy_to_matrix(p.getEulerFromQuaternion(state[5])), T[:3, :3]) < 0.01, name
+                assert rotation_angle(R_bullet, T[:3, :3]) < 0.01, name
     finally:
         p.disconnect(client)
 
@@ -211,8 +213,7 @@ def palm_rotation(side: str, kind: str, yaw_deg: float = 0.0) -> np.ndarray:
     toward_centre = 1.0 if side == "right" else -1.0
     x = np.array([1.0, 0.0, 0.0])
     z = np.array([0.0, 0.0, -1.0]) if kind == "down" else np.array([0.0, toward_centre, 0.0])
-    yaw = math.radians(toward_centre * yaw_deg)
-    turn = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    turn = rpy_to_matrix((0.0, 0.0, math.radians(toward_centre * yaw_deg)))
     return turn @ np.column_stack([x, np.cross(z, x), z])
 
 
@@ -274,8 +275,8 @@ def test_ik_is_fast(kin):
         start = time.perf_counter()
         assert kin.solve_ik_multi_seed("right", target, d.initial_configuration()).success
         restart_times.append(time.perf_counter() - start)
-    print(f"IK tracking: median {np.median(tracking_times) * 1e3:.3f} ms, {np.median(iterations)} iterations; "
-          f"from the initial pose: median {np.median(restart_times) * 1e3:.2f} ms")
+    print(f"IK tracking: median {np.median(tracking_times) * 1e3:.3f} ms, {np.median(iterations)} "
+          f"iterations; from the initial pose: median {np.median(restart_times) * 1e3:.2f} ms")
     assert np.median(iterations) <= 4
     assert np.median(tracking_times) < 1e-3   # ~0.1 ms here
     assert np.median(restart_times) < 20e-3
@@ -294,12 +295,14 @@ def test_initial_pose_raises_the_hands_above_the_near_table_edge(kin):
     q = d.initial_configuration()
     for side in d.SIDES:
         arm = d.arm_slice(side)
-        assert np.all(np.minimum(q[arm] - d.POSITION_LOWER[arm], d.POSITION_UPPER[arm] - q[arm]) > math.radians(30))
+        clearance = np.minimum(q[arm] - d.POSITION_LOWER[arm], d.POSITION_UPPER[arm] - q[arm])
+        assert np.all(clearance > math.radians(30))
         palm = kin.frame_pose(q, d.palm_frame(side))[:3, 3]
         assert TABLE.x_min <= palm[0] <= WORK_AREA.x_min + 0.01
         assert palm[2] >= TABLE.top_z + 0.15
         assert (palm[1] > 0) == (side == "left")
-        links = [d.arm_link_name(side, i) for i in range(1, 7)] + [d.hand_link_name(n) for n in d.all_hand_joint_names(side)]
+        links = [*(d.arm_link_name(side, i) for i in range(1, 7)),
+                 *(d.hand_link_name(n) for n in d.all_hand_joint_names(side))]
         lowest = min(pose[2, 3] for pose in kin.frame_poses(q, links).values())
         assert lowest > TABLE.top_z + 0.10
 
@@ -317,8 +320,8 @@ def test_head_camera_sees_the_whole_work_area_with_margin(kin, camera):
     width, height = d.HEAD_CAMERA.default_size
     K = d.camera_intrinsics(width, height)
     T = kin.frame_pose(np.zeros(24), camera)
-    corners = [(x, y, z) for x in (WORK_AREA.x_min, WORK_AREA.x_max) for y in (WORK_AREA.y_min, WORK_AREA.y_max)
-               for z in (TABLE.top_z, TABLE.top_z + 0.30)]
+    corners = [(x, y, z) for x in (WORK_AREA.x_min, WORK_AREA.x_max)
+               for y in (WORK_AREA.y_min, WORK_AREA.y_max) for z in (TABLE.top_z, TABLE.top_z + 0.30)]
     pixels = project(K, T, np.array(corners))
     assert np.all(pixels[:, 0] > 0.05 * width) and np.all(pixels[:, 0] < 0.95 * width), pixels
     assert np.all(pixels[:, 1] > 0.05 * height) and np.all(pixels[:, 1] < 0.95 * height), pixels

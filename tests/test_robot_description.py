@@ -86,8 +86,9 @@ def test_arm_limits_are_the_published_ones():
 def test_canonical_limit_arrays_follow_the_canonical_order():
     for i, name in enumerate(d.CANONICAL_JOINT_NAMES):
         limits = d.joint_limits(name)
-        assert (d.POSITION_LOWER[i], d.POSITION_UPPER[i], d.VELOCITY_LIMIT[i], d.ACCELERATION_LIMIT[i],
-                d.EFFORT_LIMIT[i]) == (limits.lower, limits.upper, limits.velocity, limits.acceleration, limits.effort)
+        arrays = (d.POSITION_LOWER, d.POSITION_UPPER, d.VELOCITY_LIMIT, d.ACCELERATION_LIMIT, d.EFFORT_LIMIT)
+        expected = (limits.lower, limits.upper, limits.velocity, limits.acceleration, limits.effort)
+        assert tuple(a[i] for a in arrays) == expected
     assert not d.POSITION_UPPER.flags.writeable
     assert d.joint_limits("right_index").upper == 1.47
     assert d.joint_limits("left_thumb_rotation").upper == 1.308
@@ -185,11 +186,13 @@ def test_coupled_joints_are_mimic_joints_of_their_actuator(urdf_root):
 
 
 def test_masses_are_the_published_ones(urdf_root):
-    mass = {link.get("name"): float(link.find("inertial/mass").get("value")) for link in urdf_root.iter("link")}
+    mass = {link.get("name"): float(link.find("inertial/mass").get("value"))
+            for link in urdf_root.iter("link")}
     for side in d.SIDES:
         assert mass[d.arm_link_name(side, 0)] == d.RM65_BASE_MASS
         assert [mass[d.arm_link_name(side, i)] for i in range(1, 7)] == list(d.RM65_LINK_MASSES)
-        hand = [mass[d.hand_base_frame(side)], *(mass[d.hand_link_name(n)] for n in d.all_hand_joint_names(side))]
+        hand = [mass[d.hand_base_frame(side)],
+                *(mass[d.hand_link_name(n)] for n in d.all_hand_joint_names(side))]
         assert sum(hand) == pytest.approx(d.HAND_MASS, abs=1e-6)
 
 
@@ -214,8 +217,8 @@ def test_every_moving_link_collides_fingers_included(urdf_root):
 
 
 def test_left_hand_mirrors_the_right():
-    for side_shapes in zip(shapes.hand_link_shapes("left", "index"), shapes.hand_link_shapes("right", "index")):
-        left, right = side_shapes
+    pairs = zip(shapes.hand_link_shapes("left", "index"), shapes.hand_link_shapes("right", "index"))
+    for left, right in pairs:
         assert left.origin.xyz == pytest.approx(d.mirror_point(right.origin.xyz))
     assert d.palm_origin("left").rpy == d.palm_origin("right").rpy
 
@@ -228,7 +231,8 @@ def test_pinocchio_loads_without_warnings_with_six_variables_per_hand():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         with captured_stderr() as err:
-            model, collision, visual = pin.buildModelsFromUrdf(str(URDF_PATH), [str(URDF_PATH.parent)], mimic=True)
+            model, collision, visual = pin.buildModelsFromUrdf(str(URDF_PATH), [str(URDF_PATH.parent)],
+                                                               mimic=True)
     assert err == [""]
     assert model.nq == model.nv == 24
     assert len(collision.geometryObjects) > 0 and len(visual.geometryObjects) > 0

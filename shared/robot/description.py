@@ -137,8 +137,8 @@ class JointLimits:
             raise ValueError(f"lower {self.lower} must be below upper {self.upper}")
 
 
-def _deg(d: float) -> float:
-    return math.radians(d)
+def _symmetric(range_deg: float, velocity: float, effort: float, acceleration: float) -> JointLimits:
+    return JointLimits(-math.radians(range_deg), math.radians(range_deg), velocity, effort, acceleration)
 
 
 # Ranges and speeds are Realman's published figures. Efforts are not published: they are the
@@ -146,12 +146,12 @@ def _deg(d: float) -> float:
 # ~40 N·m, J3 ~20 N·m, wrist ~4 N·m) with head room. Accelerations are not published: chosen
 # conservative (heavier proximal joints 5 rad/s², the rest 8 rad/s²).
 ARM_JOINT_LIMITS: tuple[JointLimits, ...] = (
-    JointLimits(_deg(-178), _deg(178), 3.14, 60.0, 5.0),
-    JointLimits(_deg(-130), _deg(130), 3.14, 60.0, 5.0),
-    JointLimits(_deg(-135), _deg(135), 3.93, 30.0, 8.0),
-    JointLimits(_deg(-178), _deg(178), 3.93, 10.0, 8.0),
-    JointLimits(_deg(-128), _deg(128), 3.93, 10.0, 8.0),
-    JointLimits(_deg(-360), _deg(360), 3.93, 10.0, 8.0),
+    _symmetric(178, 3.14, 60.0, 5.0),
+    _symmetric(130, 3.14, 60.0, 5.0),
+    _symmetric(135, 3.93, 30.0, 8.0),
+    _symmetric(178, 3.93, 10.0, 8.0),
+    _symmetric(128, 3.93, 10.0, 8.0),
+    _symmetric(360, 3.93, 10.0, 8.0),
 )
 
 # Inspire RH56BFX ranges from the vendor-CAD table. Not published in rad: speed (assumed: the
@@ -167,7 +167,7 @@ HAND_ACTUATOR_LIMITS: dict[str, JointLimits] = {
 def joint_limits(name: str) -> JointLimits:
     """Limits of any canonical joint, by name."""
     index = joint_index(name)
-    side, _, rest = name.partition("_")
+    _, _, rest = name.partition("_")       # drop the side
     if index < 2 * ARM_DOF:
         return ARM_JOINT_LIMITS[int(rest.removeprefix("joint_")) - 1]
     return HAND_ACTUATOR_LIMITS[rest]
@@ -243,7 +243,7 @@ class HandJoint:
 
     def limits(self) -> JointLimits:
         """Actuators: published; coupled joints: what the coupling reaches over the actuator's
-        range (the CAD ranges 0.8 / 0.4 / 1.56 are a hair tighter than 1.334·0.6 etc.)."""
+        range (the CAD's 0.8 / 0.4 / 1.56 differ slightly: 1.334 · 0.6 = 0.8004, for one)."""
         if self.coupling is None:
             return HAND_ACTUATOR_LIMITS[self.name]
         driver = HAND_ACTUATOR_LIMITS[self.coupling.actuator]
@@ -447,7 +447,7 @@ class StereoCamera:
 
     @property
     def vertical_fov_deg(self) -> float:
-        """What pybullet's computeProjectionMatrixFOV wants (it takes the vertical FoV)."""
+        """The vertical field of view, for renderers that take one (pybullet's FOV helper)."""
         width, height = self.aspect
         half_h = math.tan(math.radians(self.horizontal_fov_deg) / 2)
         return math.degrees(2 * math.atan(half_h * height / width))

@@ -133,8 +133,8 @@ class RobotKinematics:
         q_pin = self.to_pinocchio(q)
         pin.computeJointJacobians(self.model, self.data, q_pin)
         pin.updateFramePlacements(self.model, self.data)
-        frame_id = self.frame_id(frame)
-        return pin.getFrameJacobian(self.model, self.data, frame_id, _REFERENCE_FRAMES[reference])[:, self._v_index]
+        axes = _REFERENCE_FRAMES[reference]
+        return pin.getFrameJacobian(self.model, self.data, self.frame_id(frame), axes)[:, self._v_index]
 
     # --- inverse kinematics ----------------------------------------------------------------
 

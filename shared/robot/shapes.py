@@ -88,14 +88,13 @@ def cylinder_between(start, end, radius, material) -> Shape:
     return Shape("cylinder", (radius, length), d.Origin(centre, (0.0, pitch, yaw)), material)
 
 
-def finger_segment(start, end, radius, material, rounded_end: bool) -> tuple[Shape, ...]:
-    """A phalanx from joint `start` to `end`; a rounded one ends in a sphere that touches `end`
-    (the fingertip pad)."""
-    if not rounded_end:
-        return (cylinder_between(start, end, radius, material),)
-    start, end = np.asarray(start, dtype=float), np.asarray(end, dtype=float)
-    pad_centre = end - radius * (end - start) / np.linalg.norm(end - start)
-    return cylinder_between(start, pad_centre, radius, material), sphere(radius, tuple(pad_centre), material)
+def rounded_segment(end, radius, material) -> tuple[Shape, Shape]:
+    """A last phalanx from its joint (the link origin) to the tip point `end`: a cylinder ending
+    in a sphere that touches `end` (the fingertip pad)."""
+    end = np.asarray(end, dtype=float)
+    pad_centre = end * (1.0 - radius / np.linalg.norm(end))
+    return (cylinder_between((0.0, 0.0, 0.0), pad_centre, radius, material),
+            sphere(radius, tuple(pad_centre), material))
 
 
 def mirrored(shape: Shape) -> Shape:
@@ -168,10 +167,14 @@ _ARM_SHAPES: tuple[tuple[Shape, ...], ...] = (
 # Inspire RH56 hand (right hand; link frames from description.RIGHT_HAND_JOINTS)
 # ---------------------------------------------------------------------------------------------
 
-_PALM = (box((0.034, 0.105, 0.078), (0.0015, -0.0775, -0.0035), "hand_dark"),
-         cylinder(0.032, 0.025, "y", (0.0, -0.0125, 0.0), "hand_dark"))
-# Curled fingers converge: these leave adjacent fingertips apart when the hand closes.
+_PALM_THICKNESS = 0.034
+_PALM = (box((_PALM_THICKNESS, 0.105, 0.078),   # its -x face is the palm surface (palm frame)
+             (d.PALM_XYZ_RIGHT[0] + _PALM_THICKNESS / 2, -0.0775, -0.0035), "hand_dark"),
+         cylinder(0.032, 0.025, "y", (0.0, -0.0125, 0.0), "hand_dark"))   # wrist, on the flange
+# Curled fingers converge: these leave adjacent fingertips apart when the hand closes. The last
+# phalanges are 5% slimmer.
 _FINGER_RADIUS = {"thumb": 0.0095, "index": 0.0082, "middle": 0.0082, "ring": 0.0079, "little": 0.0075}
+_TIP_ON_LINK = dict(d.RIGHT_FINGERTIPS.values())   # last link → its fingertip point
 
 
 def _next_joint_xyz(joint_name: str) -> tuple[float, float, float]:
@@ -180,14 +183,12 @@ def _next_joint_xyz(joint_name: str) -> tuple[float, float, float]:
 
 
 def _right_hand_link_shapes(joint: d.HandJoint) -> tuple[Shape, ...]:
-    finger = "thumb" if joint.name.startswith("thumb") else joint.name.split("_")[0]
-    radius = _FINGER_RADIUS[finger]
-    tip = next((xyz for link, xyz in d.RIGHT_FINGERTIPS.values() if link == joint.name), None)
-    if tip is not None:
-        return finger_segment((0, 0, 0), tip, radius * 0.95, "finger_grey", rounded_end=True)
-    if joint.name == "thumb_rotation":   # the thumb's base knuckle, inside the palm's edge
+    if joint.name == "thumb_rotation":   # the thumb's base knuckle, at the palm's edge
         return (sphere(0.011, (-0.0044, 0.0054, -0.0046), "hand_dark"),)
-    return finger_segment((0, 0, 0), _next_joint_xyz(joint.name), radius, "finger_grey", rounded_end=False)
+    radius = _FINGER_RADIUS[joint.name.split("_")[0]]    # "thumb_bend" → "thumb"
+    if joint.name in _TIP_ON_LINK:
+        return rounded_segment(_TIP_ON_LINK[joint.name], 0.95 * radius, "finger_grey")
+    return (cylinder_between((0.0, 0.0, 0.0), _next_joint_xyz(joint.name), radius, "finger_grey"),)
 
 
 def hand_base_shapes(side: str) -> tuple[Shape, ...]:
