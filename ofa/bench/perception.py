@@ -1,0 +1,335 @@
+"""``ofa bench perception``: the perception core against the sim's ground truth.
+
+Scenes of every task and split (``shared.objects.scenes.make_scene``) are loaded into a
+PyBullet world with the robot standing at its initial pose (its arms and hands in view, as
+live), settled for a moment, and rendered from the left head camera. For each scene the
+perception core is asked to locate and pose the task's object; ground truth is the mesh-frame
+pose the sim reports. A second query per scene asks for the same object with it removed
+from the table (the answer must be "not found").
+
+Metrics: ADD, ADD-S, symmetry-aware ADD (the minimum of ADD over the catalog's symmetry
+rotations), success at 0.1 x diameter, translation and rotation error (rotation: the
+smallest over the symmetry rotations), locate precision/recall, and latency per stage.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import statistics
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+from scipy.spatial import cKDTree
+
+from services.sim.camera import render
+from services.sim.scene_loader import camera_lighting, load_scene, object_pose
+from shared.geometry import quat_to_matrix, rotation_angle, transform_from_pose
+from shared.messages import CameraFrame
+from shared.objects.catalog import load_catalog
+from shared.objects.scenes import SPLITS, make_scene, tasks
+from shared.robot.description import HEAD_CAMERA_LEFT, camera_intrinsics, initial_configuration
+from shared.robot.kinematics import RobotKinematics
+from shared.robot.urdf import URDF_PATH
+
+SETTLE_STEPS = 60     # 0.25 s at 240 Hz: objects come to rest as they would on a real table
+
+
+@dataclass
+class Capture:
+    """One rendered view with its ground truth."""
+
+    frame: CameraFrame
+    joints: np.ndarray              # the robot's canonical joint vector
+    truth: dict                     # object name -> 4x4 mesh-frame pose in world
+    task: str
+    split: str
+    seed: int
+    target: str
+
+
+class SimRig:
+    """A PyBullet world with the robot at its initial pose and a head camera."""
+
+    def __init__(self, width: int = 640, height: int = 360):
+        self.client = p.connect(p.DIRECT)
+        p.setGravity(0, 0, -9.81, physicsClientId=self.client)
+        p.setTimeStep(1 / 240, physicsClientId=self.client)
+        self.width, self.height = width, height
+        self.K = camera_intrinsics(width, height)
+        self.q = initial_configuration()
+        kin = RobotKinematics()
+        self.T_world_camera = kin.frame_pose(self.q, HEAD_CAMERA_LEFT)
+        self.robot = p.loadURDF(str(URDF_PATH), useFixedBase=True, physicsClientId=self.client)
+        positions = kin.all_joint_positions(self.q)
+        for j in range(p.getNumJoints(self.robot, physicsClientId=self.client)):
+            name = p.getJointInfo(self.robot, j, physicsClientId=self.client)[1].decode()
+            if name in positions:
+                p.resetJointState(self.robot, j, positions[name], physicsClientId=self.client)
+        self.textures: dict = {}
+        self._bodies: dict[str, int] = {}
+        self._seq = 0
+
+    def close(self):
+        p.disconnect(self.client)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _clear(self):
+        for body in self._bodies.values():
+            p.removeBody(body, physicsClientId=self.client)
+        self._bodies = {}
+
+    def capture(self, task: str, split: str = "in", seed: int = 0, *, without: tuple = (),
+                placement: dict | None = None, settle: int = SETTLE_STEPS) -> Capture:
+        """Load the scene (leaving out the objects named in `without`), settle, render."""
+        self._clear()
+        scene = make_scene(task, split, seed, placement)
+        bodies = load_scene(self.client, scene, self.textures)
+        for name in without:
+            p.removeBody(bodies.pop(name), physicsClientId=self.client)
+        # keep the robot out of the physics: it stands still at its initial pose
+        for body in bodies.values():
+            p.setCollisionFilterPair(body, self.robot, -1, -1, 0, physicsClientId=self.client)
+        for _ in range(settle):
+            p.stepSimulation(physicsClientId=self.client)
+        self._bodies = bodies
+        truth = {name: transform_from_pose(*object_pose(self.client, body))
+                 for name, body in bodies.items() if name != "table"}
+        rgb, depth = render(self.client, self.K, self.T_world_camera, self.width, self.height,
+                            lighting=camera_lighting(scene.lighting))
+        self._seq += 1
+        frame = CameraFrame(camera="left", seq=self._seq, stamp=self._seq / 15.0, rgb=rgb,
+                            depth=depth, K=self.K.copy(), T_world_camera=self.T_world_camera.copy())
+        return Capture(frame, self.q.copy(), truth, task, split, seed, scene.target.name)
+
+
+# --- metrics ------------------------------------------------------------------------------------
+
+def pose_errors(name: str, T_est: np.ndarray, T_true: np.ndarray, points: np.ndarray | None = None) -> dict:
+    """ADD, ADD-S, symmetry-aware ADD (m), translation (m) and rotation (deg) errors."""
+    obj = load_catalog().get(name)
+    if points is None:
+        points = obj.sample_points(1000, seed=7)
+    est = points @ T_est[:3, :3].T + T_est[:3, 3]
+    true = points @ T_true[:3, :3].T + T_true[:3, 3]
+    add = float(np.linalg.norm(est - true, axis=1).mean())
+    add_s = float(cKDTree(est).query(true)[0].mean())
+    rotations = obj.symmetry.rotations()
+    add_sym, rot_err = math.inf, math.inf
+    for S in rotations:
+        R = T_true[:3, :3] @ S
+        sym_true = points @ R.T + T_true[:3, 3]
+        add_sym = min(add_sym, float(np.linalg.norm(est - sym_true, axis=1).mean()))
+        rot_err = min(rot_err, math.degrees(rotation_angle(T_est[:3, :3], R)))
+    if obj.symmetry.type == "continuous":  # only the axis is defined
+        axis = np.asarray(obj.symmetry.axis)
+        cos = float(np.clip((T_est[:3, :3] @ axis) @ (T_true[:3, :3] @ axis), -1, 1))
+        rot_err = math.degrees(math.acos(cos))
+    return {"add": add, "add_s": add_s, "add_sym": add_sym,
+            "translation": float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3])),
+            "rotation_deg": rot_err, "diameter": obj.diameter}
+
+
+# --- the benchmark --------------------------------------------------------------------------------
+
+def _stats(values) -> dict:
+    values = sorted(v for v in values if v is not None)
+    if not values:
+        return {"median": None, "p95": None, "mean": None}
+    return {"median": statistics.median(values), "p95": values[int(0.95 * (len(values) - 1))],
+            "mean": statistics.fmean(values)}
+
+
+def run_queries(scenes: int, seed: int, perception=None, width: int = 640, height: int = 360,
+                progress=None) -> list[dict]:
+    """One record per query: every task x split x seed with the object present, and the same
+    scene with the object removed."""
+    from services.perception.core import ObjectNotFound, Perception
+    from services.perception.robot import RobotMask
+
+    perception = perception or Perception(robot_mask=RobotMask())
+    perception.warm_up()
+    records = []
+    with SimRig(width, height) as rig:
+        for task in tasks():
+            for split in SPLITS:
+                for s in range(seed, seed + scenes):
+                    for removed in (False, True):
+                        cap = rig.capture(task, split, s)
+                        if removed:
+                            cap = rig.capture(task, split, s, without=(cap.target,))
+                        record = {"task": task, "split": split, "seed": s, "object": cap.target,
+                                  "present": not removed}
+                        t0 = time.perf_counter()
+                        try:
+                            det = perception.pose(cap.frame, cap.target, cap.joints)
+                        except ObjectNotFound as error:
+                            record.update(found=False, latency_ms=(time.perf_counter() - t0) * 1e3,
+                                          best_confidence=error.details.get("best_confidence"))
+                        else:
+                            record.update(found=True, latency_ms=(time.perf_counter() - t0) * 1e3,
+                                          confidence=det.confidence, features=det.features,
+                                          timing_ms=det.timing_ms, candidates=det.candidates)
+                            if not removed:
+                                record.update(pose_errors(cap.target, det.T_world_object,
+                                                          cap.truth[cap.target]))
+                        records.append(record)
+                        if progress:
+                            progress(record)
+    return records
+
+
+def summarise(records: list[dict]) -> dict:
+    present = [r for r in records if r["present"]]
+    absent = [r for r in records if not r["present"]]
+    found = [r for r in present if r["found"]]
+    # a detection is right when it is on the object (centre within half a diameter)
+    correct = [r for r in found if r["translation"] < 0.5 * r["diameter"]]
+    false_positives = [r for r in absent if r["found"]]
+    detections = len(found) + len(false_positives)
+
+    def rate(rows, key):
+        return sum(1 for r in rows if r.get("found") and r[key] < 0.1 * r["diameter"]) / max(len(rows), 1)
+
+    per_object = {}
+    for name in sorted({r["object"] for r in present}):
+        rows = [r for r in present if r["object"] == name]
+        ok = [r for r in rows if r["found"]]
+        per_object[name] = {
+            "scenes": len(rows), "found": len(ok),
+            "add_s_ok": rate(rows, "add_s"), "add_sym_ok": rate(rows, "add_sym"), "add_ok": rate(rows, "add"),
+            "translation_mm": _stats([r["translation"] * 1e3 for r in ok]),
+            "rotation_deg": _stats([r["rotation_deg"] for r in ok]),
+            "latency_ms": _stats([r["latency_ms"] for r in rows]),
+        }
+    stages = sorted({k for r in found for k in r["timing_ms"]})
+    return {
+        "queries": len(records), "present": len(present), "absent": len(absent),
+        "add_s_ok": rate(present, "add_s"), "add_sym_ok": rate(present, "add_sym"),
+        "add_ok": rate(present, "add"),
+        "translation_mm": _stats([r["translation"] * 1e3 for r in found]),
+        "rotation_deg": _stats([r["rotation_deg"] for r in found]),
+        "locate": {"precision": len(correct) / max(detections, 1),
+                   "recall": len(correct) / max(len(present), 1),
+                   "false_positives": len(false_positives), "misses": len(present) - len(found)},
+        "latency_ms": _stats([r["latency_ms"] for r in present]),
+        "latency_absent_ms": _stats([r["latency_ms"] for r in absent]),
+        "stages_ms": {k: _stats([r["timing_ms"].get(k) for r in found]) for k in stages},
+        "per_object": per_object,
+    }
+
+
+def _fmt(value, digits=1, scale=1.0):
+    return "–" if value is None else f"{value * scale:.{digits}f}"
+
+
+def report(summary: dict, meta: dict) -> str:
+    s = summary
+    lines = [
+        f"# Perception benchmark: {meta['scenes']} scene(s) per task and split, seed {meta['seed']}, "
+        f"{meta['width']}x{meta['height']}",
+        "",
+        f"Machine: {meta['machine']}, load average {meta['load']}. Robot at its initial pose in view; "
+        "each scene queried with the object present and removed.",
+        "",
+        "| metric | value | goal |",
+        "|---|---|---|",
+        f"| ADD-S < 0.1d | {_fmt(s['add_s_ok'], 1, 100)} % | ≥ 99 % |",
+        f"| symmetry-aware ADD < 0.1d | {_fmt(s['add_sym_ok'], 1, 100)} % | ≥ 95 % |",
+        f"| plain ADD < 0.1d | {_fmt(s['add_ok'], 1, 100)} % | |",
+        f"| translation error mean / median / p95 | {_fmt(s['translation_mm']['mean'], 2)} / "
+        f"{_fmt(s['translation_mm']['median'], 2)} / {_fmt(s['translation_mm']['p95'], 2)} mm | mean ≤ 5 mm |",
+        f"| rotation error median / p95 | {_fmt(s['rotation_deg']['median'], 2)} / {_fmt(s['rotation_deg']['p95'], 2)} ° | |",
+        f"| locate precision / recall | {_fmt(s['locate']['precision'], 3)} / {_fmt(s['locate']['recall'], 3)} "
+        f"({s['locate']['false_positives']} false positives in {s['absent']} absent queries, "
+        f"{s['locate']['misses']} misses in {s['present']}) | |",
+        f"| locate + pose latency median / p95 | {_fmt(s['latency_ms']['median'])} / {_fmt(s['latency_ms']['p95'])} ms "
+        f"| median ≤ 150 ms |",
+        f"| not-found latency median | {_fmt(s['latency_absent_ms']['median'])} ms | |",
+        "",
+        "| object | scenes | found | ADD-S ok | sym. ADD ok | ADD ok | transl. mean (mm) | rot. median (°) | latency median (ms) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, o in s["per_object"].items():
+        lines.append(f"| {name} | {o['scenes']} | {o['found']} | {_fmt(o['add_s_ok'], 0, 100)} % | "
+                     f"{_fmt(o['add_sym_ok'], 0, 100)} % | {_fmt(o['add_ok'], 0, 100)} % | "
+                     f"{_fmt(o['translation_mm']['mean'], 2)} | {_fmt(o['rotation_deg']['median'], 2)} | "
+                     f"{_fmt(o['latency_ms']['median'])} |")
+    lines += ["", "| stage | median (ms) | p95 (ms) |", "|---|---|---|"]
+    for name, st in s["stages_ms"].items():
+        lines.append(f"| {name} | {_fmt(st['median'])} | {_fmt(st['p95'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def bench_perception(scenes: int = 3, seed: int = 0, width: int = 640, height: int = 360) -> dict:
+    """Run the benchmark: `scenes` seeds (seed, seed+1, ...) of every task and split, each
+    queried with its object present and removed. Returns the summary, the per-query records
+    and a markdown report (`"report"`)."""
+    import os
+
+    t0 = time.perf_counter()
+    records = run_queries(scenes, seed, width=width, height=height)
+    summary = summarise(records)
+    meta = {"scenes": scenes, "seed": seed, "width": width, "height": height,
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+            "load": ", ".join(f"{x:.2f}" for x in os.getloadavg()),
+            "wall_s": time.perf_counter() - t0}
+    text = report(summary, meta) + f"\nWall time {meta['wall_s']:.0f} s.\n"
+    return {"summary": summary, "meta": meta, "records": records, "report": text}
+
+
+def calibrate(records: list[dict], path=None) -> dict:
+    """Refit the confidence model (logistic regression on the identification features) from
+    benchmark records: positives are detections on the object, negatives detections of a
+    removed object or off the object. Writes services/perception/confidence.json."""
+    from scipy.optimize import minimize
+
+    from services.perception.core import CONFIDENCE_PATH
+
+    rows = [r for r in records if r.get("found")]
+    names = ["score", "colour_distance", "height_error", "rmse_mm", "log_points"]
+    X = np.array([[r["features"][n] for n in names] for r in rows])
+    y = np.array([1.0 if r["present"] and r["translation"] < 0.5 * r["diameter"] else 0.0 for r in rows])
+    mean, std = X.mean(axis=0), X.std(axis=0) + 1e-9
+    Z = (X - mean) / std
+
+    def loss(w):
+        z = Z @ w[1:] + w[0]
+        return np.sum(np.logaddexp(0, z) - y * z) + 0.5 * np.sum(w[1:] ** 2)
+
+    w = minimize(loss, np.zeros(len(names) + 1), method="BFGS").x
+    weights = {n: float(w[i + 1] / std[i]) for i, n in enumerate(names)}
+    bias = float(w[0] - sum(w[i + 1] * mean[i] / std[i] for i in range(len(names))))
+    model = {"about": json.loads((path or CONFIDENCE_PATH).read_text())["about"],
+             "bias": bias, "weights": weights, "fitted_on": {"positives": int(y.sum()), "negatives": int(len(y) - y.sum())}}
+    (path or CONFIDENCE_PATH).write_text(json.dumps(model, indent=2) + "\n")
+    return model
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m ofa.bench.perception", description=__doc__.splitlines()[0])
+    parser.add_argument("--scenes", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--calibrate", action="store_true",
+                        help="refit services/perception/confidence.json from these scenes")
+    args = parser.parse_args(argv)
+    result = bench_perception(args.scenes, args.seed)
+    if args.calibrate:
+        print(json.dumps(calibrate(result["records"]), indent=2))
+    print(json.dumps(result, indent=2, default=float) if args.json else result["report"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

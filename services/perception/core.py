@@ -1,0 +1,342 @@
+"""The perception core: locate the named object in an RGB-D frame and estimate its 6D pose.
+
+Plain Python (no bus): `Perception.locate(frame, name)` and `Perception.pose(frame, name)`
+take a camera frame (anything with rgb, depth, K, T_world_camera; `shared.messages.CameraFrame`
+on the bus) and return a `Detection`, or raise
+
+- `UnknownObject` (code `unknown_object`) for a name the catalog does not know, listing the
+  known ones;
+- `ObjectNotFound` (code `not_found`) when no segment is the object with enough confidence.
+
+Method (see docs/perception.md): tabletop segmentation (segmentation.py) with the robot's own
+points removed (robot.py), candidate segments gated by the model's size, then for each of the
+best few a model-based pose fit (pose.py) whose render-and-compare score, the colour and the
+height agreement give a calibrated confidence (a logistic model fitted on benchmark scenes,
+`confidence.json`). The best candidate above `min_confidence` is the answer; its mask is the
+segment points that lie on the fitted model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shared.errors import OfaError, RequestError
+from shared.objects.catalog import UnknownObjectError, load_catalog
+
+from .models import ObjectModel, chromaticity, object_model
+from .pose import PoseEstimate, PoseParams, View, estimate_resting, planar_icp, render_compare, track
+from .segmentation import Scene, SegmentationParams, segment
+
+CONFIDENCE_PATH = Path(__file__).with_name("confidence.json")
+
+
+class UnknownObject(RequestError):
+    code = "unknown_object"
+
+
+class ObjectNotFound(OfaError):
+    code = "not_found"
+
+
+@dataclass(frozen=True)
+class PerceptionParams:
+    segmentation: SegmentationParams = SegmentationParams()
+    pose: PoseParams = PoseParams()
+    max_candidates: int = 3         # segments that get a full pose fit
+    min_confidence: float = 0.5     # below: "not found"
+    accept_confidence: float = 0.98 # a candidate this sure ends the search
+    group_margin: float = 0.015     # m beyond the footprint radius that a segment may reach
+    mask_distance: float = 0.01     # m: segment points this close to the fitted model are its mask
+
+
+@dataclass
+class Detection:
+    """The located object: mask, box, confidence and the pose fitted while identifying it."""
+
+    object: str
+    confidence: float
+    pixels: np.ndarray              # (n,) flat pixel indices of the mask
+    width: int
+    height: int
+    estimate: PoseEstimate
+    features: dict
+    timing_ms: dict = field(default_factory=dict)
+    candidates: int = 0
+
+    @property
+    def T_world_object(self) -> np.ndarray:
+        return self.estimate.T_world_object
+
+    @property
+    def box(self) -> tuple[int, int, int, int]:
+        """(u_min, v_min, u_max, v_max), inclusive pixel coordinates."""
+        v, u = np.divmod(self.pixels, self.width)
+        return int(u.min()), int(v.min()), int(u.max()), int(v.max())
+
+    def mask(self) -> np.ndarray:
+        out = np.zeros(self.width * self.height, dtype=bool)
+        out[self.pixels] = True
+        return out.reshape(self.height, self.width)
+
+    def mask_summary(self) -> dict:
+        """JSON: area, box, centroid and the mask as COCO-style uncompressed RLE (column-major
+        run lengths, starting with a run of zeros)."""
+        v, u = np.divmod(self.pixels, self.width)
+        column_major = np.sort(u * self.height + v)
+        counts, position = [], 0
+        starts = np.flatnonzero(np.diff(column_major, prepend=-2) != 1)
+        for start, end in zip(starts, np.append(starts[1:], len(column_major))):
+            first = int(column_major[start])
+            counts += [first - position, int(end - start)]
+            position = first + int(end - start)
+        counts.append(self.width * self.height - position)
+        return {"area": int(len(self.pixels)), "box_xyxy": list(self.box),
+                "centroid_uv": [float(u.mean()), float(v.mean())],
+                "rle": {"size": [self.height, self.width], "counts": counts}}
+
+
+def _logistic(x: float) -> float:
+    return 1.0 / (1.0 + math.exp(-max(min(x, 50.0), -50.0)))
+
+
+def load_confidence_model(path: Path = CONFIDENCE_PATH) -> dict:
+    return json.loads(path.read_text())
+
+
+def confidence_of(features: dict, model: dict) -> float:
+    """The calibrated probability that a candidate is the requested object."""
+    z = model["bias"] + sum(w * features[name] for name, w in model["weights"].items())
+    return _logistic(z)
+
+
+class Perception:
+    """Locate and pose objects of the catalog. Safe to share across threads: it keeps no
+    per-frame state beyond a one-frame segmentation cache guarded by identity."""
+
+    def __init__(self, params: PerceptionParams = PerceptionParams(), robot_mask=None,
+                 confidence_model: dict | None = None):
+        self.params = params
+        self.robot_mask = robot_mask              # RobotMask or None (then joints are ignored)
+        self.confidence_model = confidence_model or load_confidence_model()
+        self.catalog = load_catalog()
+        self._cache: tuple | None = None
+
+    # --- names --------------------------------------------------------------------------------
+
+    def model(self, name: str) -> ObjectModel:
+        """The model of a catalog object (name or alias); UnknownObject lists the known ones."""
+        try:
+            obj = self.catalog.get(str(name))
+        except UnknownObjectError as error:
+            raise UnknownObject(str(error), known=self.catalog.names()) from None
+        return object_model(obj.name)
+
+    def warm_up(self, names=None) -> None:
+        """Build the models (nearest-point grids) ahead of the first query."""
+        for name in names or self.catalog.names("task"):
+            object_model(name)
+
+    # --- segmentation -------------------------------------------------------------------------
+
+    def segment(self, frame, joints=None) -> Scene:
+        key = (id(frame.depth), getattr(frame, "seq", None),
+               None if joints is None else np.asarray(joints, dtype=np.float64).tobytes())
+        cached = self._cache
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        mask = None
+        if self.robot_mask is not None and joints is not None:
+            mask = self.robot_mask.for_configuration(joints)
+        scene = segment(np.asarray(frame.depth), np.asarray(frame.K), np.asarray(frame.T_world_camera),
+                        mask, self.params.segmentation)
+        self._cache = (key, scene)
+        return scene
+
+    # --- locate and pose ----------------------------------------------------------------------
+
+    def locate(self, frame, name: str, joints=None) -> Detection:
+        """The requested object's mask, box, confidence (and the pose fitted on the way)."""
+        model = self.model(name)
+        t0 = time.perf_counter()
+        scene = self.segment(frame, joints)
+        timing = {f"segment_{k}": v for k, v in scene.timing_ms.items()}
+        timing["segment"] = (time.perf_counter() - t0) * 1e3
+        t1 = time.perf_counter()
+        view = View(np.asarray(frame.depth), np.asarray(frame.K), np.asarray(frame.T_world_camera))
+        candidates = self._candidates(model, scene, np.asarray(frame.rgb))
+        best: Detection | None = None
+        fitted = 0
+        covered = np.zeros(scene.width * scene.height, dtype=bool)
+        for seed in candidates:
+            if fitted >= self.params.max_candidates:
+                break
+            if covered[seed.pixels].mean() > 0.5:   # a fragment of a group already fitted
+                continue
+            detection, group = self._fit(model, scene, view, frame, seed)
+            fitted += 1
+            if detection is None:
+                continue
+            if detection.confidence >= self.params.min_confidence:
+                covered[group] = True
+            if best is None or detection.confidence > best.confidence:
+                best = detection
+            if best.confidence >= self.params.accept_confidence:
+                break
+        timing["identify"] = (time.perf_counter() - t1) * 1e3
+        timing["total"] = (time.perf_counter() - t0) * 1e3
+        if best is None or best.confidence < self.params.min_confidence:
+            details = {"object": model.name, "segments": len(scene.segments), "candidates": fitted}
+            if best is not None:
+                details["best_confidence"] = round(best.confidence, 4)
+            raise ObjectNotFound(f"{model.name} is not in view: "
+                                 + ("no segment on the table has its size" if best is None else
+                                    f"the best candidate has confidence {best.confidence:.2f} "
+                                    f"< {self.params.min_confidence}"), **details)
+        best.timing_ms = {**timing, **{f"pose_{k}": v for k, v in best.estimate.timing_ms.items()}}
+        best.candidates = fitted
+        return best
+
+    def pose(self, frame, name: str, joints=None) -> Detection:
+        """The requested object's 6D pose (world): locate, whose identification already fits
+        and refines the pose."""
+        return self.locate(frame, name, joints)
+
+    def track(self, frame, name: str, T_last, joints=None, min_score: float = 0.5) -> Detection:
+        """Refine the last pose (4x4, world) at camera rate: 6-DoF ICP on the points near it,
+        no plane assumption; falls back to `pose` when the refined score drops below
+        `min_score` (the object moved too far, or is gone)."""
+        model = self.model(name)
+        t0 = time.perf_counter()
+        T_last = np.asarray(T_last, dtype=np.float64)
+        depth = np.asarray(frame.depth)
+        from .segmentation import world_points
+
+        points = world_points(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
+        valid = depth.reshape(-1) > 0
+        reach = model.diameter / 2 + 0.03
+        centre = T_last[:3, :3] @ np.array([0.0, 0.0, model.height / 2]) + T_last[:3, 3]
+        near = valid & (np.linalg.norm(points - centre, axis=1) < reach)
+        if self.robot_mask is not None and joints is not None:
+            idx = np.flatnonzero(near)
+            near[idx[self.robot_mask.contains(joints, points[idx])]] = False
+        # drop the support surface under a resting object: points below its bottom face
+        idx = np.flatnonzero(near)
+        local_z = (points[idx] - T_last[:3, 3]) @ T_last[:3, 2]
+        pixels = idx[local_z > self.params.segmentation.min_height]
+        view = View(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
+        if len(pixels) >= self.params.segmentation.min_points:
+            estimate = track(model, view, T_last, points[pixels], pixels, self.params.pose)
+            if estimate.score >= min_score:
+                on_model = self._on_model(model, estimate.T_world_object, points[pixels])
+                mask = pixels[on_model] if on_model.any() else pixels
+                features = {"score": estimate.score, "mode": "track"}
+                return Detection(model.name, estimate.score, mask, frame.depth.shape[1],
+                                 frame.depth.shape[0], estimate, features,
+                                 {"track": (time.perf_counter() - t0) * 1e3})
+        detection = self.pose(frame, name, joints)
+        detection.timing_ms["track_lost"] = (time.perf_counter() - t0) * 1e3
+        return detection
+
+    # --- internals ----------------------------------------------------------------------------
+
+    def _candidates(self, model: ObjectModel, scene: Scene, rgb: np.ndarray) -> list:
+        """Segments that could be (part of) the object, most likely first: size gates, then
+        ranked by colour and height agreement (the confidence model's weights)."""
+        H, r = model.height, model.radius
+        weights = self.confidence_model["weights"]
+        colours = rgb.reshape(-1, 3)
+        out = []
+        for seg in scene.segments:
+            extent = np.ptp(seg.plane_xy, axis=0).max() if seg.size > 1 else 0.0
+            if seg.top > 1.3 * H + 0.015 or extent > 2 * r + 0.03:
+                continue
+            if seg.bottom > 0.5 * H + 0.02:      # floats above the table: not resting on it
+                continue
+            chroma = chromaticity(np.median(colours[seg.pixels].astype(np.float64), axis=0))
+            prior = (weights["colour_distance"] * float(np.linalg.norm(chroma - model.chroma))
+                     + weights["height_error"] * abs(math.log(max(seg.top, 1e-3) / H))
+                     + weights["log_points"] * math.log(seg.size))
+            out.append((-prior, seg))
+        out.sort(key=lambda item: item[0])
+        return [seg for _, seg in out]
+
+    def _group(self, model: ObjectModel, scene: Scene, centre_xy: np.ndarray, margin: float):
+        """Candidate pixels within the footprint (+margin) of a centre, not above the model."""
+        index = np.flatnonzero(scene.candidate)
+        local = scene.plane.to_plane(scene.points[index])
+        keep = ((np.linalg.norm(local[:, :2] - centre_xy, axis=1) < model.radius + margin)
+                & (local[:, 2] < model.height + margin))
+        return index[keep]
+
+    def _on_model(self, model: ObjectModel, T: np.ndarray, points: np.ndarray) -> np.ndarray:
+        m = (points - T[:3, 3]) @ T[:3, :3]
+        idx = model.nearest(m)
+        ok = idx >= 0
+        d = np.linalg.norm(m - model.icp_points[np.where(ok, idx, 0)], axis=1)
+        return ok & (d < self.params.mask_distance)
+
+    def _fit(self, model: ObjectModel, scene: Scene, view: View, frame, seg):
+        """(Detection or None, the group's pixels or None) for one seed segment."""
+        params = self.params
+        plane = scene.plane
+        seed_centre = seg.plane_xy.mean(axis=0)
+        pixels = self._group(model, scene, seed_centre, model.radius + params.group_margin)
+        if len(pixels) < params.segmentation.min_points:
+            return None, None
+        estimate = estimate_resting(model, view, plane.frame, scene.points[pixels], pixels, params.pose)
+        # regroup around the fitted origin (fragments cut apart by an occluder join here) and
+        # refine once more on the regrouped points; a seed far from the object's centre (a
+        # fragment of a large object) moves the group, and then the search runs again on it
+        first_group = pixels
+        for _ in range(2):
+            t0 = time.perf_counter()
+            T_plane = np.linalg.inv(plane.frame) @ estimate.T_world_object
+            regrouped = self._group(model, scene, T_plane[:2, 3], params.group_margin)
+            if len(regrouped) < params.segmentation.min_points:
+                return None, first_group
+            if len(np.setdiff1d(regrouped, pixels, assume_unique=True)) < 0.2 * len(regrouped):
+                pixels = regrouped
+                break
+            pixels = regrouped
+            first_group = np.union1d(first_group, pixels)
+            estimate = estimate_resting(model, view, plane.frame, scene.points[pixels], pixels, params.pose)
+        q = plane.to_plane(scene.points[pixels])
+        camera = plane.to_plane(view.T_world_camera[None, :3, 3])[0]
+        state = np.array([[T_plane[0, 3], T_plane[1, 3], math.atan2(T_plane[1, 0], T_plane[0, 0])]])
+        rng = np.random.default_rng(params.pose.seed)
+        sample = q if len(q) <= params.pose.fine_points else q[rng.choice(len(q), params.pose.fine_points, replace=False)]
+        state, rmse, _ = planar_icp(model, sample, state, params.pose.fine_thresholds[-3:], camera,
+                                    params.pose.damping)
+        from .pose import states_to_world
+
+        T = states_to_world(plane.frame, state)[0]
+        scores = render_compare(model, T[None], view, pixels, params.pose)
+        T[:3, :3] = model.canonical_rotation(T[:3, :3])
+        estimate = PoseEstimate(T, float(scores.score[0]), float(scores.fit[0]), float(scores.coverage[0]),
+                                int(scores.visible[0]), float(scores.depth_error[0]), float(rmse[0]),
+                                estimate.hypotheses,
+                                {**estimate.timing_ms, "regroup": (time.perf_counter() - t0) * 1e3})
+        on_model = self._on_model(model, T, scene.points[pixels])
+        mask = pixels[on_model]
+        if len(mask) < params.segmentation.min_points // 2:
+            return None, np.union1d(first_group, pixels)
+        rgb = np.asarray(frame.rgb).reshape(-1, 3)[mask].astype(np.float64) / 255.0
+        chroma = chromaticity(np.median(rgb, axis=0))
+        heights = plane.height(scene.points[mask])
+        top = float(np.percentile(heights, 98))
+        features = {
+            "score": estimate.score, "fit": estimate.fit, "coverage": estimate.coverage,
+            "colour_distance": float(np.linalg.norm(chroma - model.chroma)),
+            "height_error": abs(math.log(max(top, 1e-3) / model.height)),
+            "rmse_mm": estimate.inlier_rmse * 1e3,
+            "log_points": math.log(len(mask)),
+        }
+        confidence = confidence_of(features, self.confidence_model)
+        return (Detection(model.name, confidence, mask, scene.width, scene.height, estimate, features),
+                np.union1d(first_group, pixels))

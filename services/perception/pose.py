@@ -1,0 +1,322 @@
+"""Model-based 6D pose from a depth segment: hypotheses, ICP refinement, render-and-compare.
+
+In the spirit of FoundationPose's model-based mode, on a CPU budget:
+
+1. **Hypotheses.** An object on the support plane rests on its bottom face, so its pose is
+   the plane frame times (x, y, yaw). Yaws are sampled every `yaw_step_deg` over the range
+   the symmetry leaves (a full turn; half a turn for the tray; one yaw for a body of
+   revolution); for each, the translation puts the centroid of the model points that face the
+   camera on the centroid of the segment.
+2. **Refinement.** Point-to-plane ICP, scene points to model (so that occluded model parts
+   pull nothing), over (x, y, yaw) for all hypotheses at once with shrinking inlier
+   distances; correspondences come from the model's nearest-point grid.
+3. **Render-and-compare.** Each refined hypothesis projects the model's camera-facing surface
+   points into the depth image. A point whose depth agrees (within `match_tol`) is a match, a
+   point where the camera sees *through* it (observed depth farther, or no return) is a
+   violation, a point behind an observed surface is occluded (neutral: the hand or the
+   object itself hides it). `fit` = matches / (non-occluded points), `coverage` = the
+   segment's pixels that the model covers; score = fit x coverage. The wrong side of a mug
+   handle puts handle points over free table (violations) and leaves the real handle's
+   pixels uncovered, so it loses.
+4. The best few are refined further on all segment points and re-scored; the winner is
+   reported in its canonical symmetric equivalent (ObjectModel.canonical_rotation).
+
+`track` refines a previous pose with 6-DoF point-to-plane ICP (no plane assumption: the
+object may be in the hand) and scores it the same way.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .models import ObjectModel
+
+
+@dataclass(frozen=True)
+class PoseParams:
+    yaw_step_deg: float = 15.0
+    coarse_points: int = 150        # scene points per hypothesis in the first ICP
+    coarse_score_points: int = 2000 # model points per hypothesis in the first scoring
+    coarse_thresholds: tuple = (0.03, 0.02, 0.015, 0.01, 0.008, 0.006)
+    keep: int = 3                   # hypotheses carried into the fine stage
+    fine_points: int = 1200
+    fine_thresholds: tuple = (0.012, 0.008, 0.006, 0.005, 0.004, 0.004, 0.004, 0.004)
+    track_thresholds: tuple = (0.03, 0.02, 0.012, 0.008, 0.006, 0.005, 0.004, 0.004)
+    match_tol: float = 0.010        # m, render vs observed depth agreement
+    violation_tol: float = 0.015    # m, observed farther than the model by more: violation
+    damping: float = 1e-6
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class View:
+    """The observation pose estimation works on (one camera frame)."""
+
+    depth: np.ndarray               # (h, w) float32 m, 0 = no return
+    K: np.ndarray
+    T_world_camera: np.ndarray
+
+    @property
+    def T_camera_world(self) -> np.ndarray:
+        return np.linalg.inv(self.T_world_camera)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.depth.shape
+
+
+@dataclass
+class Scores:
+    score: np.ndarray               # (H,) fit x coverage
+    fit: np.ndarray
+    coverage: np.ndarray
+    visible: np.ndarray             # (H,) non-occluded camera-facing model points
+    violations: np.ndarray          # (H,) count
+    depth_error: np.ndarray         # (H,) m, mean |render - observed| over matches
+
+
+@dataclass
+class PoseEstimate:
+    T_world_object: np.ndarray      # 4x4, canonical among the symmetric equivalents
+    score: float
+    fit: float
+    coverage: float
+    visible: int
+    depth_error: float
+    inlier_rmse: float              # m, ICP point-to-plane residual over inliers
+    hypotheses: int
+    timing_ms: dict = field(default_factory=dict)
+
+
+# --- planar (resting) ICP over many hypotheses ---------------------------------------------------
+
+def _rot2(yaw: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)   # (H, 2, 2)
+
+
+def planar_icp(model: ObjectModel, q: np.ndarray, states: np.ndarray, thresholds,
+               camera: np.ndarray, damping: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refine (H, 3) states [x, y, yaw] (plane frame) so that scene points q (n, 3, plane
+    frame) lie on the model. A pair counts only when its model normal faces the camera
+    (`camera`: its centre in the plane frame): the camera cannot have seen a back face.
+    Returns states, inlier RMSE (H,) and inlier fraction (H,)."""
+    states = np.array(states, dtype=np.float64)
+    ray = q - camera
+    H = len(states)
+    rmse = np.full(H, np.inf)
+    frac = np.zeros(H)
+    n_points = len(q)
+    qz = np.broadcast_to(q[None, :, 2], (H, n_points))
+    for threshold in thresholds:
+        c = np.cos(states[:, 2])[:, None]
+        s = np.sin(states[:, 2])[:, None]
+        rx = q[None, :, 0] - states[:, 0:1]                       # (H, n): q - t
+        ry = q[None, :, 1] - states[:, 1:2]
+        m = np.stack([c * rx + s * ry, -s * rx + c * ry, qz], axis=-1)   # R^T (q - t)
+        idx = model.nearest(m)
+        ok = idx >= 0
+        safe = np.where(ok, idx, 0)
+        p = model.icp_points[safe]
+        n = model.icp_normals[safe]
+        d = m - p
+        dist2 = (d * d).sum(axis=-1)
+        r = (d * n).sum(axis=-1)
+        nx = c * n[..., 0] - s * n[..., 1]                         # normals in the plane frame
+        ny = s * n[..., 0] + c * n[..., 1]
+        facing = nx * ray[None, :, 0] + ny * ray[None, :, 1] + n[..., 2] * ray[None, :, 2] < 0
+        w = (ok & facing & (dist2 < threshold * threshold)).astype(np.float64)
+        J = np.stack([nx, ny, -ry * nx + rx * ny], axis=-1)       # (H, n, 3)
+        Jw = J * w[..., None]
+        JtJ = Jw.transpose(0, 2, 1) @ J + damping * np.eye(3)
+        Jtr = (Jw * r[..., None]).sum(axis=1)
+        states += np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        count = w.sum(axis=1)
+        rmse = np.sqrt((w * r * r).sum(axis=1) / np.maximum(count, 1))
+        frac = count / n_points
+    return states, rmse, frac
+
+
+def states_to_world(plane_frame: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """(H, 4, 4) world poses of plane-frame states [x, y, yaw]."""
+    H = len(states)
+    T = np.tile(np.eye(4), (H, 1, 1))
+    T[:, :2, :2] = _rot2(states[:, 2])
+    T[:, 0, 3], T[:, 1, 3] = states[:, 0], states[:, 1]
+    return plane_frame[None] @ T
+
+
+# --- 6-DoF ICP (tracking) -------------------------------------------------------------------------
+
+def _se3_exp(delta: np.ndarray) -> np.ndarray:
+    v, w = delta[:3], delta[3:]
+    angle = float(np.linalg.norm(w))
+    K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+    if angle < 1e-9:
+        R = np.eye(3) + K
+    else:
+        R = np.eye(3) + math.sin(angle) / angle * K + (1 - math.cos(angle)) / angle**2 * (K @ K)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, v
+    return T
+
+
+def icp_6dof(model: ObjectModel, q_world: np.ndarray, T: np.ndarray, thresholds,
+             camera: np.ndarray, damping: float = 1e-6) -> tuple[np.ndarray, float, float]:
+    """Point-to-plane ICP of world points onto the model from pose T (model in world); pairs
+    with a model normal facing away from the camera (world centre `camera`) are ignored."""
+    T = np.array(T, dtype=np.float64)
+    rmse, frac = math.inf, 0.0
+    for threshold in thresholds:
+        m = (q_world - T[:3, 3]) @ T[:3, :3]
+        idx = model.nearest(m)
+        ok = idx >= 0
+        p = model.icp_points[np.where(ok, idx, 0)]
+        n = model.icp_normals[np.where(ok, idx, 0)]
+        d = m - p
+        facing = ((q_world - camera) * (n @ T[:3, :3].T)).sum(axis=1) < 0
+        w = ok & facing & (np.linalg.norm(d, axis=1) < threshold)
+        if w.sum() < 6:
+            return T, math.inf, 0.0
+        r = (d * n).sum(axis=1)[w]
+        J = np.hstack([n[w], np.cross(m[w], n[w])])
+        delta = np.linalg.solve(J.T @ J + damping * np.eye(6), J.T @ r)
+        T = T @ _se3_exp(delta)
+        rmse, frac = float(np.sqrt((r * r).mean())), float(w.mean())
+    return T, rmse, frac
+
+
+# --- render and compare ----------------------------------------------------------------------------
+
+def render_compare(model: ObjectModel, poses: np.ndarray, view: View, segment_pixels: np.ndarray,
+                   params: PoseParams = PoseParams(), points: int | None = None) -> Scores:
+    """Score (H, 4, 4) world poses of the model against the observed depth (see module doc);
+    `points` uses only the first that many scoring points (they are a uniform sample in any
+    prefix), for a coarse pass."""
+    h, w = view.shape
+    T = view.T_camera_world[None] @ poses                              # (H, 4, 4) object in camera
+    model_points = model.points[:points]
+    model_normals = model.normals[:points]
+    P = np.einsum("hij,nj->hni", T[:, :3, :3], model_points) + T[:, None, :3, 3]
+    N = np.einsum("hij,nj->hni", T[:, :3, :3], model_normals)
+    z = P[..., 2]
+    front = (np.einsum("hni,hni->hn", N, P) < 0) & (z > 1e-3)
+    zs = np.where(front, z, 1.0)
+    u = np.rint(P[..., 0] / zs * view.K[0, 0] + view.K[0, 2]).astype(np.int64)
+    v = np.rint(P[..., 1] / zs * view.K[1, 1] + view.K[1, 2]).astype(np.int64)
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    flat = np.where(inside, v * w + u, 0)
+    observed = view.depth.reshape(-1)[flat].astype(np.float64)
+    gap = observed - z                                                  # > 0: we see behind it
+    violation = inside & ((observed <= 0) | (gap > params.violation_tol))
+    occluded = inside & (observed > 0) & (gap < -params.match_tol)
+    considered = inside & ~occluded
+    closeness = np.clip(1.0 - (gap / params.match_tol) ** 2, 0.0, 1.0) * (considered & ~violation)
+    visible = considered.sum(axis=1)
+    fit = closeness.sum(axis=1) / np.maximum(visible, 1)
+    matched = closeness > 0
+    depth_error = np.abs(gap * matched).sum(axis=1) / np.maximum(matched.sum(axis=1), 1)
+    # coverage on a 2x2-pixel grid (the model points are ~1 per pixel at the head camera)
+    cw, ch = (w + 1) // 2, (h + 1) // 2
+    cells = np.where(inside, (v // 2) * cw + (u // 2), -1)
+    H = len(poses)
+    hit = np.zeros((H, ch * cw + 1), dtype=bool)
+    hit[np.repeat(np.arange(H), cells.shape[1]), cells.reshape(-1)] = True  # -1 -> last column
+    hit[:, -1] = False
+    sv, su = np.divmod(np.asarray(segment_pixels), w)
+    seg_cells = np.unique((sv // 2) * cw + (su // 2))
+    coverage = hit[:, seg_cells].mean(axis=1) if len(seg_cells) else np.zeros(H)
+    return Scores(fit * coverage, fit, coverage, visible, violation.sum(axis=1), depth_error)
+
+
+# --- the estimators -----------------------------------------------------------------------------
+
+def _subsample(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    if len(points) <= count:
+        return points
+    return points[rng.choice(len(points), count, replace=False)]
+
+
+def _yaws(model: ObjectModel, step_deg: float) -> np.ndarray:
+    if model.yaw_period == 0.0:
+        return np.zeros(1)
+    step = math.radians(step_deg)
+    return np.arange(0.0, model.yaw_period - 1e-9, step)
+
+
+def initial_states(model: ObjectModel, q: np.ndarray, camera_plane: np.ndarray, yaws: np.ndarray) -> np.ndarray:
+    """(H, 3) [x, y, yaw]: the camera-facing model centroid on the segment centroid."""
+    centre = q.mean(axis=0)
+    view_dir = centre - camera_plane
+    view_dir /= np.linalg.norm(view_dir)
+    R = _rot2(yaws)                                                     # (H, 2, 2)
+    sample = slice(0, 1000)
+    pts = np.einsum("hij,nj->hni", R, model.points[sample, :2])
+    nrm = np.einsum("hij,nj->hni", R, model.normals[sample, :2])
+    facing = (nrm @ view_dir[:2] + model.normals[None, sample, 2] * view_dir[2]) < 0  # (H, N)
+    counts = np.maximum(facing.sum(axis=1), 1)
+    visible_centre = (pts * facing[..., None]).sum(axis=1) / counts[:, None]
+    return np.column_stack([centre[0] - visible_centre[:, 0], centre[1] - visible_centre[:, 1], yaws])
+
+
+def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, points_world: np.ndarray,
+                     pixels: np.ndarray, params: PoseParams = PoseParams()) -> PoseEstimate:
+    """Pose of `model` resting on the plane (frame z = plane normal) from its segment."""
+    import time
+
+    timing = {}
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(params.seed)
+    R_p, t_p = plane_frame[:3, :3], plane_frame[:3, 3]
+    q = (points_world - t_p) @ R_p
+    camera_plane = (view.T_world_camera[:3, 3] - t_p) @ R_p
+    yaws = _yaws(model, params.yaw_step_deg)
+    states = initial_states(model, q, camera_plane, yaws)
+    # a large object seen in part (a tray under a hand) starts far from its true centre:
+    # wide first correspondences let its far walls pull it into place
+    coarse = tuple(max(t, f * model.radius) for t, f in
+                   zip(params.coarse_thresholds, (0.45, 0.35, 0.25, 0.15, 0.0, 0.0, 0.0)))
+    coarse = coarse + params.coarse_thresholds[len(coarse):]
+    states, _, _ = planar_icp(model, _subsample(q, params.coarse_points, rng), states,
+                              coarse, camera_plane, params.damping)
+    timing["hypotheses"] = (time.perf_counter() - t0) * 1e3
+
+    t1 = time.perf_counter()
+    scores = render_compare(model, states_to_world(plane_frame, states), view, pixels, params,
+                            params.coarse_score_points)
+    order = np.argsort(-scores.score)[: params.keep]
+    timing["score"] = (time.perf_counter() - t1) * 1e3
+
+    t2 = time.perf_counter()
+    fine_q = _subsample(q, params.fine_points, rng)
+    states, rmse, _ = planar_icp(model, fine_q, states[order], params.fine_thresholds, camera_plane,
+                                 params.damping)
+    poses = states_to_world(plane_frame, states)
+    scores = render_compare(model, poses, view, pixels, params)
+    best = int(np.argmax(scores.score))
+    timing["refine"] = (time.perf_counter() - t2) * 1e3
+    T = poses[best].copy()
+    T[:3, :3] = model.canonical_rotation(T[:3, :3])
+    return PoseEstimate(T, float(scores.score[best]), float(scores.fit[best]),
+                        float(scores.coverage[best]), int(scores.visible[best]),
+                        float(scores.depth_error[best]), float(rmse[best]), len(yaws), timing)
+
+
+def track(model: ObjectModel, view: View, T_last: np.ndarray, points_world: np.ndarray,
+          pixels: np.ndarray, params: PoseParams = PoseParams()) -> PoseEstimate:
+    """Refine the previous pose T_last with 6-DoF ICP on nearby points, then score it."""
+    import time
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(params.seed)
+    T, rmse, _ = icp_6dof(model, _subsample(points_world, params.fine_points, rng), T_last,
+                          params.track_thresholds, view.T_world_camera[:3, 3], params.damping)
+    scores = render_compare(model, T[None], view, pixels, params)
+    T = T.copy()
+    T[:3, :3] = model.canonical_rotation(T[:3, :3])
+    return PoseEstimate(T, float(scores.score[0]), float(scores.fit[0]), float(scores.coverage[0]),
+                        int(scores.visible[0]), float(scores.depth_error[0]), rmse, 1,
+                        {"track": (time.perf_counter() - t0) * 1e3})

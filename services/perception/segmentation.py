@@ -1,0 +1,225 @@
+"""Tabletop segmentation from one depth image: the support plane, then the things on it.
+
+1. Back-project the depth image into world points (the camera pose is known).
+2. Support plane: RANSAC over a subsample with a gravity prior (normal within
+   `max_tilt_deg` of world +z; the highest plane wins a near tie, so the table beats the
+   floor), refined by least squares on its inliers.
+3. Candidates: points between `min_height` and `max_height` above the plane whose foot lies
+   inside the plane's observed extent (its inliers' convex hull), minus the points that lie on
+   the robot's own geometry (`RobotMask`, from forward kinematics) when joint positions are
+   known.
+4. Clusters: the candidates in a voxel grid (`voxel` m), 26-connected components; objects
+   closer than a voxel merge (the scenes keep 2 cm between footprints).
+
+Everything is numpy/scipy on the caller's thread; no state is kept between frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import ConvexHull, Delaunay
+
+
+@dataclass(frozen=True)
+class SegmentationParams:
+    stride: int = 4                 # plane fit on every stride-th pixel in both directions
+    ransac_iterations: int = 60
+    plane_threshold: float = 0.008  # m, RANSAC inlier distance
+    refine_threshold: float = 0.003 # m, least-squares refinement inlier distance
+    max_tilt_deg: float = 20.0      # support plane normal vs world +z
+    min_height: float = 0.006       # m above the plane: lower points belong to the plane
+    max_height: float = 0.45        # m above the plane
+    voxel: float = 0.01             # m, clustering grid
+    min_points: int = 25            # smaller clusters are noise
+    seed: int = 0
+
+
+class SegmentationError(RuntimeError):
+    """No support plane in view (no depth, or nothing horizontal)."""
+
+
+@dataclass(frozen=True)
+class Plane:
+    normal: np.ndarray              # (3,) unit, pointing up (away from the floor)
+    offset: float                   # n·x + offset = height above the plane
+    hull: np.ndarray                # (k, 2) the observed extent, in plane coordinates
+    frame: np.ndarray               # (4, 4) plane frame in world: z = normal, origin on it
+    inliers: int
+
+    def height(self, points: np.ndarray) -> np.ndarray:
+        return points @ self.normal + self.offset
+
+    def to_plane(self, points: np.ndarray) -> np.ndarray:
+        """World points -> plane frame coordinates (x, y on the plane, z = height)."""
+        R, t = self.frame[:3, :3], self.frame[:3, 3]
+        return (points - t) @ R
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    label: int
+    pixels: np.ndarray              # (n,) flat pixel indices into the image
+    points: np.ndarray              # (n, 3) world points
+    plane_xy: np.ndarray            # (n, 2) their feet on the plane (plane coordinates)
+    heights: np.ndarray             # (n,) above the plane
+
+    @property
+    def size(self) -> int:
+        return len(self.pixels)
+
+    @property
+    def top(self) -> float:
+        return float(np.percentile(self.heights, 98)) if self.size else 0.0
+
+    @property
+    def bottom(self) -> float:
+        return float(np.percentile(self.heights, 2)) if self.size else 0.0
+
+    @property
+    def centroid(self) -> np.ndarray:
+        return self.points.mean(axis=0)
+
+    def box(self, width: int) -> tuple[int, int, int, int]:
+        """(u_min, v_min, u_max, v_max) in pixels, inclusive."""
+        v, u = np.divmod(self.pixels, width)
+        return int(u.min()), int(v.min()), int(u.max()), int(v.max())
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """One segmented frame: the plane, the candidate points and the clusters among them."""
+
+    plane: Plane
+    width: int
+    height: int
+    points: np.ndarray              # (h*w, 3) world points of every pixel (garbage where depth 0)
+    valid: np.ndarray               # (h*w,) depth > 0
+    candidate: np.ndarray           # (h*w,) bool: above the plane, inside its extent, not robot
+    robot: np.ndarray               # (h*w,) bool: on the robot's geometry
+    segments: list[Segment] = field(default_factory=list)
+    timing_ms: dict = field(default_factory=dict)
+
+
+def world_points(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray) -> np.ndarray:
+    """(h*w, 3) world points of every pixel (depth 0 maps to the camera centre)."""
+    h, w = depth.shape
+    u = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    z = depth.astype(np.float64).reshape(-1)
+    rays = np.empty((h, w, 3))
+    rays[..., 0] = u[None, :]
+    rays[..., 1] = v[:, None]
+    rays[..., 2] = 1.0
+    R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+    dirs = rays.reshape(-1, 3) @ R.T
+    return dirs * z[:, None] + t
+
+
+def _plane_frame(normal: np.ndarray, offset: float, anchor: np.ndarray) -> np.ndarray:
+    """A frame with z = normal, x as close to world x as possible, origin = anchor's foot."""
+    x = np.array([1.0, 0.0, 0.0]) - normal * normal[0]
+    x /= np.linalg.norm(x)
+    y = np.cross(normal, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, y, normal
+    T[:3, 3] = anchor - normal * (anchor @ normal + offset)
+    return T
+
+
+def fit_plane(points: np.ndarray, params: SegmentationParams = SegmentationParams()) -> Plane:
+    """The support plane among (n, 3) world points (RANSAC with a gravity prior + refinement)."""
+    if len(points) < 50:
+        raise SegmentationError(f"only {len(points)} depth points: cannot find a support plane")
+    rng = np.random.default_rng(params.seed)
+    sample = points if len(points) <= 4000 else points[rng.choice(len(points), 4000, replace=False)]
+    triples = sample[rng.integers(0, len(sample), (params.ransac_iterations, 3))]
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    norms = np.linalg.norm(normals, axis=1)
+    ok = norms > 1e-9
+    normals[ok] /= norms[ok, None]
+    normals *= np.where(normals[:, 2:3] < 0, -1.0, 1.0)
+    ok &= normals[:, 2] >= np.cos(np.radians(params.max_tilt_deg))
+    if not ok.any():
+        raise SegmentationError("no horizontal support plane in view")
+    normals, triples = normals[ok], triples[ok]
+    offsets = -np.einsum("ij,ij->i", normals, triples[:, 0])
+    distance = np.abs(sample @ normals.T + offsets)          # (n, k)
+    counts = (distance < params.plane_threshold).sum(axis=0)
+    # the highest of the planes that are nearly as well supported as the best
+    good = counts >= 0.8 * counts.max()
+    heights = -offsets / normals[:, 2]
+    best = int(np.flatnonzero(good)[np.argmax(heights[good])])
+    normal, offset = normals[best], offsets[best]
+    for threshold in (params.plane_threshold, params.refine_threshold):
+        inliers = points[np.abs(points @ normal + offset) < threshold]
+        if len(inliers) < 3:
+            raise SegmentationError("the support plane has too few points")
+        centre = inliers.mean(axis=0)
+        _, _, vt = np.linalg.svd(inliers - centre, full_matrices=False)
+        normal = vt[2] * (1.0 if vt[2, 2] > 0 else -1.0)
+        offset = -normal @ centre
+    frame = _plane_frame(normal, offset, centre)
+    xy = (inliers - frame[:3, 3]) @ frame[:3, :2]
+    hull = xy[ConvexHull(xy).vertices] if len(xy) >= 3 else xy
+    return Plane(normal, float(offset), hull, frame, len(inliers))
+
+
+def segment(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray,
+            robot_mask=None, params: SegmentationParams = SegmentationParams()) -> Scene:
+    """Plane, candidates and clusters of one frame. `robot_mask(points) -> bool array` marks
+    points on the robot (see robot.RobotMask)."""
+    import time
+
+    timing = {}
+    t0 = time.perf_counter()
+    h, w = depth.shape
+    points = world_points(depth, K, T_world_camera)
+    valid = depth.reshape(-1) > 0
+    grid = np.zeros((h, w), dtype=bool)
+    grid[::params.stride, ::params.stride] = True
+    sub = grid.reshape(-1) & valid
+    plane = fit_plane(points[sub], params)
+    timing["plane"] = (time.perf_counter() - t0) * 1e3
+
+    t1 = time.perf_counter()
+    height = np.full(h * w, -1.0)
+    height[valid] = plane.height(points[valid])
+    above = valid & (height > params.min_height) & (height < params.max_height)
+    index = np.flatnonzero(above)
+    local = plane.to_plane(points[index])
+    inside = Delaunay(plane.hull).find_simplex(local[:, :2]) >= 0 if len(plane.hull) >= 3 else \
+        np.zeros(len(index), dtype=bool)
+    index, local = index[inside], local[inside]
+    robot = np.zeros(h * w, dtype=bool)
+    if robot_mask is not None and len(index):
+        on_robot = robot_mask(points[index])
+        robot[index[on_robot]] = True
+        index, local = index[~on_robot], local[~on_robot]
+    candidate = np.zeros(h * w, dtype=bool)
+    candidate[index] = True
+    timing["candidates"] = (time.perf_counter() - t1) * 1e3
+
+    t2 = time.perf_counter()
+    segments = []
+    if len(index):
+        cells = np.floor(local / params.voxel).astype(np.int64)
+        cells -= cells.min(axis=0)
+        shape = tuple(cells.max(axis=0) + 1)
+        occupied = np.zeros(shape, dtype=bool)
+        occupied[cells[:, 0], cells[:, 1], cells[:, 2]] = True
+        labels, count = ndimage.label(occupied, structure=np.ones((3, 3, 3), dtype=bool))
+        point_label = labels[cells[:, 0], cells[:, 1], cells[:, 2]]
+        order = np.argsort(point_label, kind="stable")
+        bounds = np.searchsorted(point_label[order], np.arange(1, count + 2))
+        for label in range(1, count + 1):
+            members = order[bounds[label - 1]:bounds[label]]
+            if len(members) < params.min_points:
+                continue
+            pix = index[members]
+            segments.append(Segment(label, pix, points[pix], local[members, :2],
+                                    local[members, 2]))
+    timing["clusters"] = (time.perf_counter() - t2) * 1e3
+    return Scene(plane, w, h, points, valid, candidate, robot, segments, timing)
