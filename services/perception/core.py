@@ -202,6 +202,36 @@ class Perception:
         best.candidates = fitted
         return best
 
+    def locate_with_backend(self, frame, name: str, backend, joints=None) -> Detection:
+        """Locate with a learned backend (backends.py): its mask proposals replace the
+        geometric segments as seeds; the CAD-model fit and the confidence are the same."""
+        from .segmentation import Segment
+
+        model = self.model(name)
+        t0 = time.perf_counter()
+        scene = self.segment(frame, joints)
+        proposals = backend.propose(np.asarray(frame.rgb), model.name, self.params.max_candidates)
+        timing = {"segment": scene.timing_ms, "backend": (time.perf_counter() - t0) * 1e3}
+        view = View(np.asarray(frame.depth), np.asarray(frame.K), np.asarray(frame.T_world_camera))
+        best = None
+        for proposal in proposals:
+            pixels = np.flatnonzero(np.asarray(proposal.mask).reshape(-1) & scene.candidate)
+            if len(pixels) < self.params.segmentation.min_points:
+                continue
+            local = scene.plane.to_plane(scene.points[pixels])
+            seed = Segment(-1, pixels, scene.points[pixels], local[:, :2], local[:, 2])
+            detection, _ = self._fit(model, scene, view, frame, seed)
+            if detection is not None:
+                detection.features["backend_score"] = proposal.score
+                if best is None or detection.confidence > best.confidence:
+                    best = detection
+        if best is None or best.confidence < self.params.min_confidence:
+            raise ObjectNotFound(f"{model.name} is not in view ({backend.name} backend: "
+                                 f"{len(proposals)} proposals, none fits the model)", object=model.name)
+        best.timing_ms = {"backend": timing["backend"], "total": (time.perf_counter() - t0) * 1e3}
+        best.candidates = len(proposals)
+        return best
+
     def pose(self, frame, name: str, joints=None) -> Detection:
         """The requested object's 6D pose (world): locate, whose identification already fits
         and refines the pose."""
@@ -266,12 +296,26 @@ class Perception:
         out.sort(key=lambda item: item[0])
         return [seg for _, seg in out]
 
-    def _group(self, model: ObjectModel, scene: Scene, centre_xy: np.ndarray, margin: float):
-        """Candidate pixels within the footprint (+margin) of a centre, not above the model."""
+    def _group(self, model: ObjectModel, scene: Scene, centre_xy: np.ndarray, margin: float,
+               yaw: float | None = None):
+        """Candidate pixels on the object's footprint, not above the model: within a circle of
+        the footprint radius (+margin) about a centre, or, once a pose is known (`yaw`), within
+        the model's own outline at that pose grown by `margin` (so that a neighbour beside a
+        long object stays out)."""
         index = np.flatnonzero(scene.candidate)
         local = scene.plane.to_plane(scene.points[index])
-        keep = ((np.linalg.norm(local[:, :2] - centre_xy, axis=1) < model.radius + margin)
-                & (local[:, 2] < model.height + margin))
+        keep = local[:, 2] < model.height + margin
+        rel = local[:, :2] - centre_xy
+        if yaw is None:
+            keep &= np.linalg.norm(rel, axis=1) < model.radius + margin
+        else:
+            c, s = math.cos(yaw), math.sin(yaw)
+            outline = model.obj.footprint @ np.array([[c, s], [-s, c]])      # rotated by yaw
+            edges = np.roll(outline, -1, axis=0) - outline
+            normals = np.column_stack([edges[:, 1], -edges[:, 0]])            # outward (CCW)
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+            offsets = (outline * normals).sum(axis=1)
+            keep &= ((rel @ normals.T) <= offsets + margin).all(axis=1)
         return index[keep]
 
     def _on_model(self, model: ObjectModel, T: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -297,7 +341,8 @@ class Perception:
         for _ in range(2):
             t0 = time.perf_counter()
             T_plane = np.linalg.inv(plane.frame) @ estimate.T_world_object
-            regrouped = self._group(model, scene, T_plane[:2, 3], params.group_margin)
+            regrouped = self._group(model, scene, T_plane[:2, 3], params.group_margin,
+                                    math.atan2(T_plane[1, 0], T_plane[0, 0]))
             if len(regrouped) < params.segmentation.min_points:
                 return None, first_group
             if len(np.setdiff1d(regrouped, pixels, assume_unique=True)) < 0.2 * len(regrouped):

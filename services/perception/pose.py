@@ -259,7 +259,26 @@ def initial_states(model: ObjectModel, q: np.ndarray, camera_plane: np.ndarray, 
     facing = (nrm @ view_dir[:2] + model.normals[None, sample, 2] * view_dir[2]) < 0  # (H, N)
     counts = np.maximum(facing.sum(axis=1), 1)
     visible_centre = (pts * facing[..., None]).sum(axis=1) / counts[:, None]
-    return np.column_stack([centre[0] - visible_centre[:, 0], centre[1] - visible_centre[:, 1], yaws])
+    states = np.column_stack([centre[0] - visible_centre[:, 0], centre[1] - visible_centre[:, 1], yaws])
+    return _with_offsets(model, q, states)
+
+
+def _with_offsets(model: ObjectModel, q: np.ndarray, states: np.ndarray, step: float = 0.025,
+                  limit: float = 0.12) -> np.ndarray:
+    """More translation seeds where the segment is much smaller than the model (part of a
+    large object hidden, e.g. a tray under a hand): the centroid guess can then be off by
+    more than ICP's basin, so seeds are spread over the unseen length along each model axis."""
+    size = np.ptp(model.points[:, :2], axis=0)
+    out = []
+    for x, y, yaw in states:
+        c, s = math.cos(yaw), math.sin(yaw)
+        local = q[:, :2] @ np.array([[c, -s], [s, c]])            # segment in the model's axes
+        slack = np.clip(size - np.ptp(local, axis=0), 0.0, limit)
+        axes = [np.arange(-d, d + 1e-9, step) if d >= step else np.zeros(1) for d in slack]
+        for dx in axes[0]:
+            for dy in axes[1]:
+                out.append((x + c * dx - s * dy, y + s * dx + c * dy, yaw))
+    return np.array(out)
 
 
 def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, points_world: np.ndarray,
@@ -275,6 +294,7 @@ def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, po
     camera_plane = (view.T_world_camera[:3, 3] - t_p) @ R_p
     yaws = _yaws(model, params.yaw_step_deg)
     states = initial_states(model, q, camera_plane, yaws)
+    hypotheses = len(states)
     # a large object seen in part (a tray under a hand) starts far from its true centre:
     # wide first correspondences let its far walls pull it into place
     coarse = tuple(max(t, f * model.radius) for t, f in
@@ -302,7 +322,7 @@ def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, po
     T[:3, :3] = model.canonical_rotation(T[:3, :3])
     return PoseEstimate(T, float(scores.score[best]), float(scores.fit[best]),
                         float(scores.coverage[best]), int(scores.visible[best]),
-                        float(scores.depth_error[best]), float(rmse[best]), len(yaws), timing)
+                        float(scores.depth_error[best]), float(rmse[best]), hypotheses, timing)
 
 
 def track(model: ObjectModel, view: View, T_last: np.ndarray, points_world: np.ndarray,

@@ -1,0 +1,162 @@
+"""Perception core on sim scenes with the robot in view: pose per task, mug handle side,
+not found, unknown names, catalog integrity, tracking, the learned-backend interface."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from ofa.bench.perception import SimRig, pose_errors
+from services.perception.backends import BackendUnavailable, load_backend
+from services.perception.core import ObjectNotFound, Perception, UnknownObject
+from services.perception.models import object_model
+from services.perception.robot import RobotMask
+from shared.objects.catalog import load_catalog
+from shared.objects.scenes import tasks
+
+
+@pytest.fixture(scope="module")
+def rig():
+    with SimRig() as r:
+        yield r
+
+
+@pytest.fixture(scope="module")
+def perception():
+    return Perception(robot_mask=RobotMask())
+
+
+def test_catalog_has_what_perception_needs():
+    catalog = load_catalog()
+    for obj in catalog:
+        assert obj.mesh_path.is_file() and len(obj.mesh.faces) > 0, obj.name
+        assert obj.category and obj.symmetry.type in ("none", "discrete", "continuous")
+        assert obj.diameter > 0 and len(obj.rgba) == 4
+        assert obj.mesh.vertices[:, 2].min() == pytest.approx(0.0, abs=1e-6), f"{obj.name}: origin at the bottom"
+    for task in tasks().values():
+        model = object_model(task.object)
+        assert model.height > 0 and model.radius > 0
+        probe = model.icp_points[:200] + 0.001
+        found = model.icp_points[model.nearest(probe)]
+        exact = model.tree.query(probe)[0]
+        assert np.all(np.linalg.norm(found - probe, axis=1) <= exact + 0.002)
+
+
+# One scene per task, the split chosen so that the object is not hidden by a hand.
+SCENES = [("grasp_cup", "background", 1), ("take_mug", "position", 0), ("hold_scanner", "in", 0),
+          ("catch_loopy", "background", 0), ("pinch_toy", "position", 0), ("grasp_sanitizer", "in", 0),
+          ("lift_tray", "in", 0)]
+
+
+@pytest.mark.parametrize("task,split,seed", SCENES)
+def test_pose_within_tolerance_on_every_task(rig, perception, task, split, seed):
+    capture = rig.capture(task, split, seed)
+    detection = perception.pose(capture.frame, capture.target, capture.joints)
+    errors = pose_errors(capture.target, detection.T_world_object, capture.truth[capture.target])
+    assert errors["add_sym"] < 0.1 * errors["diameter"]
+    assert errors["translation"] < 0.005
+    assert detection.confidence > 0.9
+    summary = detection.mask_summary()
+    assert summary["area"] == len(detection.pixels) > 0
+    assert sum(summary["rle"]["counts"]) == capture.frame.width * capture.frame.height
+
+
+@pytest.mark.parametrize("yaw_deg", [-90.0, 90.0])
+def test_mug_handle_side_is_right(rig, perception, yaw_deg):
+    """The same spot, the handle turned to either side: the estimate follows it."""
+    capture = rig.capture("take_mug", "position", 0,
+                          placement={"mug": {"xy": [0.5, 0.0], "yaw": math.radians(yaw_deg)}})
+    detection = perception.pose(capture.frame, "mug", capture.joints)
+    R = detection.T_world_object[:3, :3]
+    handle = R[:, 0]                       # +x of the mug points through the handle
+    assert math.degrees(math.atan2(handle[1], handle[0])) == pytest.approx(yaw_deg, abs=10.0)
+
+
+def test_not_found_when_the_object_is_removed(rig, perception):
+    present = rig.capture("grasp_cup", "background", 1)
+    capture = rig.capture("grasp_cup", "background", 1, without=("cup",))
+    assert len(capture.truth) >= 1           # the distractors are still there
+    with pytest.raises(ObjectNotFound) as error:
+        perception.locate(capture.frame, "cup", capture.joints)
+    assert error.value.code == "not_found"
+    # asking for an object that was never in the scene is the same answer
+    with pytest.raises(ObjectNotFound):
+        perception.locate(present.frame, "scanner", present.joints)
+
+
+def test_unknown_names_are_rejected_with_the_known_ones(rig, perception):
+    capture = rig.capture("grasp_cup", "in", 0)
+    with pytest.raises(UnknownObject) as error:
+        perception.locate(capture.frame, "teapot")
+    assert "mug" in str(error.value) and "cup" in error.value.details["known"]
+    assert perception.model("Coffee Mug").name == "mug"
+
+
+def test_robot_points_are_never_objects(rig, perception):
+    capture = rig.capture("grasp_cup", "in", 0, without=("cup",))
+    scene = perception.segment(capture.frame, capture.joints)
+    assert scene.robot.sum() > 1000          # the arms and hands are in view
+    assert not scene.segments                # and nothing of them is left to segment
+    without_joints = Perception().segment(capture.frame)
+    for segment in without_joints.segments:  # unfiltered hand clusters float: never candidates
+        assert segment.bottom > 0.1
+
+
+def test_tracking_refines_from_the_last_pose(rig, perception):
+    capture = rig.capture("hold_scanner", "in", 0)
+    truth = capture.truth["scanner"]
+    start = truth.copy()
+    start[:3, 3] += [0.01, -0.008, 0.005]   # the last pose, a little off
+    c, s = math.cos(0.1), math.sin(0.1)
+    start[:3, :3] = start[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    detection = perception.track(capture.frame, "scanner", start, capture.joints)
+    errors = pose_errors("scanner", detection.T_world_object, truth)
+    assert errors["translation"] < 0.004 and errors["rotation_deg"] < 3.0
+    assert "track" in detection.timing_ms
+
+
+def test_backend_folder_errors_are_clear(tmp_path):
+    with pytest.raises(BackendUnavailable, match="no backend folder"):
+        load_backend(tmp_path / "missing")
+    with pytest.raises(BackendUnavailable, match="backend description"):
+        load_backend(tmp_path)
+    (tmp_path / "backend.json").write_text(json.dumps({"kind": "owlv2_sam"}))
+    with pytest.raises(BackendUnavailable, match="transformers|weights"):
+        load_backend(tmp_path)
+    (tmp_path / "backend.json").write_text(json.dumps({"kind": "torchscript"}))
+    with pytest.raises(BackendUnavailable, match="TorchScript model"):
+        load_backend(tmp_path)
+
+
+def test_learned_backend_interface_with_a_tiny_random_model(tmp_path, rig, perception):
+    """A tiny randomly initialised scripted segmenter, loaded from a folder, drives locate."""
+    torch = pytest.importorskip("torch")
+
+    class TinySegmenter(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            torch.manual_seed(0)
+            self.embed = torch.nn.Embedding(256, 4)
+            self.conv = torch.nn.Conv2d(3, 4, 3, padding=1)
+
+        def forward(self, image, query):
+            features = self.conv(image)                                # (1, 4, H, W)
+            text = self.embed(query).mean(dim=1)                       # (1, 4)
+            logits = (features * text[:, :, None, None]).sum(dim=1, keepdim=True)
+            masks = torch.cat([logits, -logits, torch.full_like(logits, 10.0)], dim=1)
+            return masks, torch.tensor([[0.1, 0.2, 0.3]])
+
+    torch.jit.script(TinySegmenter()).save(str(tmp_path / "segmenter.pt"))
+    (tmp_path / "backend.json").write_text(json.dumps({"kind": "torchscript", "model": "segmenter.pt"}))
+    backend = load_backend(tmp_path)
+    capture = rig.capture("hold_scanner", "in", 0)
+    proposals = backend.propose(capture.frame.rgb, "scanner")
+    assert proposals and proposals[0].mask.shape == capture.frame.depth.shape
+    assert proposals[0].score == pytest.approx(1 / (1 + math.exp(-0.3)), abs=1e-6)
+    # the last proposal is the whole image: the CAD fit on its depth points finds the scanner
+    detection = perception.locate_with_backend(capture.frame, "scanner", backend, capture.joints)
+    errors = pose_errors("scanner", detection.T_world_object, capture.truth["scanner"])
+    assert errors["add_sym"] < 0.1 * errors["diameter"]
