@@ -4,8 +4,8 @@ Scenes of every task and split (``shared.objects.scenes.make_scene``) are loaded
 PyBullet world with the robot standing at its initial pose (its arms and hands in view, as
 live), settled for a moment, and rendered from the left head camera. For each scene the
 perception core is asked to locate and pose the task's object; ground truth is the mesh-frame
-pose the sim reports. A second query per scene asks for the same object with it removed
-from the table (the answer must be "not found").
+pose the sim reports. Two more queries per scene must answer "not found": the same object
+with it removed from the table, and another task's object that is not in the scene.
 
 Metrics: ADD, ADD-S, symmetry-aware ADD (the minimum of ADD over the catalog's symmetry
 rotations), success at 0.1 x diameter, translation and rotation error (rotation: the
@@ -162,15 +162,22 @@ def run_queries(scenes: int, seed: int, perception=None, width: int = 640, heigh
         for task in tasks():
             for split in SPLITS:
                 for s in range(seed, seed + scenes):
-                    for removed in (False, True):
+                    for query in ("present", "removed", "other"):
                         cap = rig.capture(task, split, s)
-                        if removed:
+                        wanted = cap.target
+                        if query == "removed":
                             cap = rig.capture(task, split, s, without=(cap.target,))
-                        record = {"task": task, "split": split, "seed": s, "object": cap.target,
-                                  "present": not removed}
+                        elif query == "other":   # another task's object, never in this scene
+                            names = [t.object for t in tasks().values()]
+                            wanted = names[(names.index(cap.target) + 1 + s) % len(names)]
+                            if wanted == cap.target:
+                                wanted = names[(names.index(cap.target) + 1) % len(names)]
+                        record = {"task": task, "split": split, "seed": s, "object": wanted,
+                                  "present": query == "present", "query": query}
+                        removed = query != "present"
                         t0 = time.perf_counter()
                         try:
-                            det = perception.pose(cap.frame, cap.target, cap.joints)
+                            det = perception.pose(cap.frame, wanted, cap.joints)
                         except ObjectNotFound as error:
                             record.update(found=False, latency_ms=(time.perf_counter() - t0) * 1e3,
                                           best_confidence=error.details.get("best_confidence"))
@@ -238,7 +245,7 @@ def report(summary: dict, meta: dict) -> str:
         f"{meta['width']}x{meta['height']}",
         "",
         f"Machine: {meta['machine']}, load average {meta['load']}. Robot at its initial pose in view; "
-        "each scene queried with the object present and removed.",
+        "each scene queried with the object present, removed, and for another task's object.",
         "",
         "| metric | value | goal |",
         "|---|---|---|",

@@ -1,0 +1,88 @@
+"""The perception node through a real Zenoh router: frames in, JSON queries answered, errors."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from ofa.bench.perception import SimRig, pose_errors
+from services.perception.node import PerceptionConfig, PerceptionNode
+from shared.errors import RemoteError
+from shared.geometry import transform_from_pose
+from shared.messages import RobotState
+
+
+@pytest.fixture(scope="module")
+def captures():
+    with SimRig() as rig:
+        yield rig.capture("hold_scanner", "in", 0), rig.capture("hold_scanner", "in", 0, without=("scanner",))
+
+
+@pytest.fixture
+def node(make_bus):
+    service = PerceptionNode(make_bus(), PerceptionConfig(visualise=False))
+    service.start()
+    yield service
+    service.stop()
+
+
+def _wait(predicate, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def _robot_state(joints) -> RobotState:
+    return RobotState(stamp=0.0, tick=0, mode="idle", servo_done=0, position=np.asarray(joints, dtype=np.float64),
+                      velocity=np.zeros(len(joints)), wrist_poses=np.zeros((2, 7)), palm_poses=np.zeros((2, 7)))
+
+
+def test_node_answers_locate_and_pose_through_the_router(node, bus, captures):
+    present, absent = captures
+    keys = bus.keys
+    with pytest.raises(RemoteError) as error:
+        bus.query(keys.perception_pose, {"object": "scanner"}, timeout=10)
+    assert error.value.code == "no_frame"
+
+    detections = []
+    got = threading.Event()
+    bus.subscribe(keys.perception_detection, lambda value, _key: (detections.append(value), got.set()))
+    bus.put(keys.robot_state, _robot_state(present.joints))
+    bus.put(keys.camera("left"), present.frame)
+    assert _wait(lambda: node.frames > 0 and node.health_details()["robot_state"])
+
+    reply = bus.query(keys.perception_pose, {"object": "barcode scanner"}, timeout=20)
+    assert reply["object"] == "scanner" and reply["frame"] == "world"
+    T = transform_from_pose(reply["position"], reply["quaternion_xyzw"])
+    errors = pose_errors("scanner", T, present.truth["scanner"])
+    assert errors["add_sym"] < 0.1 * errors["diameter"] and errors["translation"] < 0.005
+    assert 0.0 < reply["score"] <= 1.0 and reply["timing_ms"]["total"] > 0
+    assert reply["frame_seq"] == present.frame.seq
+
+    located = bus.query(keys.perception_locate, {"object": "scanner"}, timeout=20)
+    u0, v0, u1, v1 = located["box_xyxy"]
+    assert 0 <= u0 <= u1 < present.frame.width and 0 <= v0 <= v1 < present.frame.height
+    assert sum(located["mask"]["rle"]["counts"]) == present.frame.width * present.frame.height
+    assert got.wait(5) and detections[0]["object"] == "scanner"
+
+    tracked = bus.query(keys.perception_pose, {"object": "scanner", "track": True}, timeout=20)
+    assert np.allclose(tracked["position"], reply["position"], atol=0.003)
+
+    with pytest.raises(RemoteError) as error:
+        bus.query(keys.perception_pose, {"object": "teapot"}, timeout=10)
+    assert error.value.code == "unknown_object" and "scanner" in error.value.message
+    with pytest.raises(RemoteError) as error:
+        bus.query(keys.perception_locate, {}, timeout=10)
+    assert error.value.code == "bad_request"
+
+    bus.put(keys.camera("left"), absent.frame)
+    assert _wait(lambda: node.health_details()["last_frame_seq"] == absent.frame.seq)
+    with pytest.raises(RemoteError) as error:
+        bus.query(keys.perception_locate, {"object": "scanner"}, timeout=20)
+    assert error.value.code == "not_found"
