@@ -1,0 +1,152 @@
+"""Pre-manipulation poses (paper Eq. 1): the offsets data, Eq. 1 itself, mirroring, symmetry."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from shared import pre_manipulation as pm
+from shared.geometry import make_transform, rotation_angle, rpy_to_matrix, transform_from_pose
+from shared.objects.catalog import Symmetry, load_catalog
+from shared.objects.scenes import make_scene, task_spec, tasks
+from shared.robot import description as d
+from shared.robot.kinematics import IKOptions, robot_kinematics
+
+
+def yaw_pose(x, y, z, yaw):
+    return make_transform(rpy_to_matrix((0.0, 0.0, yaw)), (x, y, z))
+
+
+def test_eq1_for_known_inputs():
+    # An object turned 90 degrees about z at (0.5, -0.2, 0.75); an offset 0.1 m along the
+    # object's x with the palm turned -90 degrees about the object's x.
+    T_o = yaw_pose(0.5, -0.2, 0.75, math.pi / 2)
+    delta = make_transform(rpy_to_matrix((-math.pi / 2, 0.0, 0.0)), (0.1, 0.0, 0.02))
+    T_m = pm.pre_manipulation_pose(T_o, delta)
+    # t_m = t_o + R_o Δt_o: the object's x is world +y.
+    np.testing.assert_allclose(T_m[:3, 3], [0.5, -0.1, 0.77], atol=1e-12)
+    # R_m = R_o ΔR
+    np.testing.assert_allclose(T_m[:3, :3], rpy_to_matrix((0, 0, math.pi / 2)) @ rpy_to_matrix((-math.pi / 2, 0, 0)),
+                               atol=1e-12)
+    np.testing.assert_allclose(T_m, T_o @ delta, atol=1e-12)
+
+
+def test_cylinder_side_pose_is_the_data_moved_back_by_the_standoff():
+    spec = pm.candidate_specs("cylinder", ["right"])[0]
+    assert spec.name == "side"
+    offset = spec.hands["right"]
+    T_o = yaw_pose(0.5, -0.2, 0.75, 0.0)
+    [best] = [c for c in pm.pre_manipulation_poses(T_o, "cylinder", None, ["right"]) if c.name == "side"]
+    T_m, T_g = best.poses["right"], best.grasps["right"]
+    np.testing.assert_allclose(T_g[:3, 3], T_o[:3, 3] + offset.position, atol=1e-12)
+    # T_m is the grasp moved back along -normal by the standoff (5 cm).
+    np.testing.assert_allclose(T_m[:3, 3], T_g[:3, 3] - 0.05 * T_g[:3, 2], atol=1e-12)
+    np.testing.assert_allclose(T_m[:3, :3], T_g[:3, :3], atol=1e-12)
+    # Palm upright facing +y (the cup's axis), fingers forward, thumb side (right hand: -y
+    # of the palm) up.
+    np.testing.assert_allclose(T_m[:3, 2], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(T_m[:3, 0], [1, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(T_m[:3, 1], [0, 0, -1], atol=1e-12)
+
+
+def test_every_catalog_category_but_the_table_has_offsets_that_face_the_object():
+    catalog = load_catalog()
+    wanted = {o.category for o in catalog if o.role != "fixture"}
+    assert wanted <= set(pm.categories())
+    for category in pm.categories():
+        for spec in pm.candidate_specs(category, None):
+            for side, offset in spec.hands.items():
+                R = offset.rotation
+                np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+                assert np.linalg.det(R) == pytest.approx(1.0)
+                assert 0.02 <= offset.standoff <= 0.1, (category, spec.name)
+                # The palm faces the object: the middle of every object of the category lies
+                # in front of the palm surface.
+                for obj in (o for o in catalog if o.category == category):
+                    middle = np.array([0.0, 0.0, obj.extents[2] / 2])
+                    assert (middle - offset.position) @ R[:, 2] > 0.0, (obj.name, spec.name, side)
+
+
+def test_the_left_hand_gets_the_mirror_image():
+    right = pm.candidate_specs("cylinder", ["right"])[0].hands["right"]
+    left = pm.candidate_specs("cylinder", ["left"])[0].hands["left"]
+    mirror = np.diag([1.0, -1.0, 1.0])
+    np.testing.assert_allclose(left.position, mirror @ right.position)
+    np.testing.assert_allclose(left.rotation[:, 0], mirror @ right.rotation[:, 0])   # fingers
+    np.testing.assert_allclose(left.rotation[:, 2], mirror @ right.rotation[:, 2])   # normal
+    # The left palm's y points toward its index = up, the same physical grasp mirrored.
+    np.testing.assert_allclose(left.rotation[:, 1], [0, 0, 1], atol=1e-12)
+    tray = pm.candidate_specs("tray", None)
+    assert [c.sides for c in tray] == [("left", "right")]
+    np.testing.assert_allclose(tray[0].hands["left"].position, mirror @ tray[0].hands["right"].position)
+
+
+def test_tasks_get_candidates_for_their_hands():
+    catalog = load_catalog()
+    for name, spec in tasks().items():
+        category = catalog.get(spec.object).category
+        for candidate in pm.candidate_specs(category, spec.hands):
+            assert set(candidate.sides) == set(spec.hands)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, 2.0, -2.9])
+def test_a_symmetric_object_gives_the_same_pose_whatever_yaw_the_estimate_has(yaw):
+    cup = load_catalog().get("cup")
+    reference = pm.for_object("cup", yaw_pose(0.5, -0.2, 0.75, 0.0))[0].poses["right"]
+    turned = pm.for_object("cup", yaw_pose(0.5, -0.2, 0.75, yaw))[0].poses["right"]
+    assert cup.symmetry.type == "continuous"
+    # Variants are 10 degrees apart: at most 5 degrees (and the matching arc) between them.
+    assert rotation_angle(reference[:3, :3], turned[:3, :3]) <= math.radians(5.0) + 1e-9
+    assert np.linalg.norm(reference[:3, 3] - turned[:3, 3]) <= 0.09 * math.radians(5.0) + 1e-6
+
+
+@pytest.mark.parametrize("yaw", [0.1, math.pi - 0.1, -math.pi + 0.05])
+def test_the_tray_gives_each_hand_its_own_end(yaw):
+    best = pm.for_object("tray", yaw_pose(0.5, 0.0, 0.75, yaw), ["left", "right"])[0]
+    assert best.poses["right"][1, 3] < -0.2 < 0.2 < best.poses["left"][1, 3]
+    assert best.poses["right"][:3, 2] @ [0, 1, 0] > 0.95    # palms face each other
+    assert best.poses["left"][:3, 2] @ [0, -1, 0] > 0.95
+
+
+def test_symmetric_objects_get_a_variant_the_arm_reaches():
+    """The geometric reach score picks variants that IK reaches, across every task's
+    collection and position-test rectangles (IK only: collisions are the planner's)."""
+    kin = robot_kinematics()
+    catalog = load_catalog()
+    q0 = d.initial_configuration()
+    for task in ("grasp_cup", "grasp_sanitizer", "lift_tray", "pinch_toy"):
+        spec = task_spec(task)
+        for split in ("in", "position"):
+            for seed in range(6):
+                target = make_scene(task, split, seed).target
+                obj = catalog.get(target.name)
+                T_o = transform_from_pose(target.position, target.quat_xyzw)
+                best = pm.pre_manipulation_poses(T_o, obj.category, obj.symmetry, spec.hands)[0]
+                assert best.reachable
+                for side, T_m in best.poses.items():
+                    result = kin.solve_ik_multi_seed(side, T_m, q0, options=IKOptions(limit_margin=0.05))
+                    assert result.success, (task, split, seed, result.reason)
+
+
+def test_the_reach_cost_flags_poses_out_of_reach():
+    far = yaw_pose(1.2, -0.2, 0.8, 0.0)
+    assert pm.reach_cost("right", far) >= pm.UNREACHABLE
+    near = pm.for_object("cup", yaw_pose(0.5, -0.2, 0.75, 0.0))[0]
+    assert near.reachable and near.cost < 1.0
+
+
+def test_bad_input_gives_clear_errors():
+    with pytest.raises(pm.PreManipulationError, match="no pre-manipulation offsets for category 'support'"):
+        pm.candidate_specs("support")
+    with pytest.raises(pm.PreManipulationError, match="no candidate for hands left\\+right"):
+        pm.candidate_specs("cylinder", ["left", "right"])
+    bad = yaw_pose(0.5, 0.0, 0.75, 0.0)
+    bad[0, 3] = float("nan")
+    with pytest.raises(pm.PreManipulationError, match="finite"):
+        pm.pre_manipulation_poses(bad, "cylinder")
+    skew = yaw_pose(0.5, 0.0, 0.75, 0.0)
+    skew[:3, :3] *= 2.0
+    with pytest.raises(pm.PreManipulationError, match="rotation"):
+        pm.pre_manipulation_poses(skew, "cylinder", Symmetry("continuous"))
