@@ -42,3 +42,59 @@ services:
     depends_on:
     - viewer
     restart: unless-stopped
+  sim:
+    image: ofa-runtime:latest
+    command:
+    - python
+    - -m
+    - services.sim.node
+    environment:
+      OFA_ZENOH_CONNECT: tcp/router:7447
+      OFA_ZENOH_USER: sim
+      OFA_ZENOH_PASSWORD: sim-dev
+      OFA_ROBOT: ${OFA_ROBOT:-sim0}
+      OFA_RUN_ID: ${OFA_RUN_ID:-compose}
+      OFA_RERUN_URL: rerun+http://viewer:9876/proxy
+    depends_on:
+    - router
+    - viewer
+    - router
+    restart: on-failure
+    healthcheck:
+      test:
+      - CMD
+      - ofa
+      - health
+      - sim
+      interval: 5s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
+  robot:
+    image: ofa-runtime:latest
+    command:
+    - python
+    - -m
+    - services.robot.node
+    environment:
+      OFA_ZENOH_CONNECT: tcp/router:7447
+      OFA_ZENOH_USER: robot
+      OFA_ZENOH_PASSWORD: robot-dev
+      OFA_ROBOT: ${OFA_ROBOT:-sim0}
+      OFA_RUN_ID: ${OFA_RUN_ID:-compose}
+      OFA_RERUN_URL: rerun+http://viewer:9876/proxy
+    depends_on:
+    - router
+    - viewer
+    - sim
+    restart: on-failure
+    healthcheck:
+      test:
+      - CMD
+      - ofa
+      - health
+      - robot
+      interval: 5s
+      timeout: 5s
+      retries: 3
+      start_period: 60s

@@ -40,6 +40,8 @@ GRAPH: tuple[ServiceSpec, ...] = (
     ServiceSpec("router", "router", restart="always"),
     ServiceSpec("viewer", "viewer", restart="always"),
     ServiceSpec("recorder", "recorder", depends_on=("viewer",), restart="always"),
+    ServiceSpec("sim", "service", "services.sim.node", depends_on=("router",)),
+    ServiceSpec("robot", "service", "services.robot.node", depends_on=("sim",), commands_robot=True),
 )
 
 

@@ -88,6 +88,16 @@ def log_data(entity: str, archetype, *, sim_time: float | None = None, frame: in
         _state["dropped"] += 1
 
 
+def log_batch(items, *, sim_time: float | None = None, frame: int | None = None, static: bool = False):
+    """Queue several ``(entity, archetype)`` pairs logged at one time, as one queue item."""
+    if not _state["enabled"]:
+        return
+    try:
+        _queue.put_nowait((list(items), None, sim_time, frame, static))
+    except queue.Full:
+        _state["dropped"] += 1
+
+
 def dropped() -> int:
     return _state["dropped"]
 
@@ -103,7 +113,11 @@ def _drain():
                 rr.set_time("sim", duration=sim_time)
             if frame is not None:
                 rr.set_time("frame", sequence=frame)
-            rr.log(entity, archetype, static=static)
+            if isinstance(entity, list):  # a batch from log_batch
+                for name, arch in entity:
+                    rr.log(name, arch, static=static)
+            else:
+                rr.log(entity, archetype, static=static)
         except Exception:
             log.exception("rerun log of %s failed", entity)
 

@@ -16,7 +16,7 @@ from deploy.router import open_router
 from shared.bus import Bus, BusConfig
 from shared.errors import NoResponder
 
-TEST_GRAPH = GRAPH + (
+TEST_GRAPH = tuple(s for s in GRAPH if not s.on_bus) + (
     ServiceSpec("sim", "service", "services.sim.node"),
     ServiceSpec("robot", "service", "services.robot.node", depends_on=("sim",), commands_robot=True),
     ServiceSpec("planner", "service", "services.planner.node"),

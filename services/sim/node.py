@@ -1,0 +1,269 @@
+"""The sim service: the PyBullet twin on the bus.
+
+- ``realtime``: physics at ``physics_hz`` paced to the wall clock; joint state at ``state_hz``,
+  the head cameras at ``camera_hz``, the clock at 10 Hz.
+- ``lockstep``: time advances only in ``sim/step`` queries (``{"steps": n}`` in JSON, or a
+  binary ``joint_targets`` message from the robot service that also sets the targets). Cameras
+  render on the camera ticks the step crosses, so the frames are part of the deterministic run.
+
+PyBullet is not thread-safe and its EGL renderer is bound to the thread that loaded it, so one
+thread owns the world: it steps physics (realtime) and runs every request handed to it by
+:meth:`SimNode.on_world`; the bus handlers only wait for its answers.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from concurrent.futures import Future
+from dataclasses import dataclass
+
+import rerun as rr
+
+from services.sim.world import SimWorld
+from shared import viz
+from shared.bus import Request
+from shared.config import load_config
+from shared.errors import RequestError
+from shared.messages import CameraFrame, JointState, JointTargets
+from shared.objects.scenes import SPLITS, make_scene, tasks
+from shared.service import Service, main_for
+
+MAX_STEPS_PER_REQUEST = 240 * 120
+
+
+@dataclass
+class SimConfig:
+    mode: str = "realtime"          # realtime | lockstep
+    physics_hz: int = 240
+    camera_hz: float = 15.0
+    state_hz: float = 120.0
+    width: int = 640
+    height: int = 360
+    cameras: list = None            # default: ["left", "right"]
+    task: str = "grasp_cup"         # the scene loaded at start
+    split: str = "in"
+    seed: int = 0
+    renderer: str = "auto"          # auto | egl | tiny
+    viz_camera_every: int = 1       # log every n-th camera frame to Rerun
+
+    def __post_init__(self):
+        if self.mode not in ("realtime", "lockstep"):
+            raise ValueError(f"sim mode must be realtime or lockstep, got {self.mode!r}")
+        self.cameras = list(self.cameras or ["left", "right"])
+        for name in self.cameras:
+            if name not in ("left", "right"):
+                raise ValueError(f"unknown camera {name!r}: the head has left and right")
+
+    def every(self, hz: float) -> int:
+        """Physics ticks between two events at ``hz`` (at least 1)."""
+        return max(1, round(self.physics_hz / hz))
+
+
+class SimNode(Service):
+    name = "sim"
+
+    def setup(self) -> None:
+        cfg: SimConfig = self.config or load_config("sim", SimConfig)
+        self.config = cfg
+        self.requests: queue.Queue = queue.Queue()
+        self.pending_targets = None
+        self.resets = 0
+        self.frames_published = 0
+        self.wired = threading.Event()   # publishers declared: the world may start publishing
+        self.world_thread = threading.Thread(target=self.run_world, name="world", daemon=True)
+        self.world_ready = Future()
+        self.world_thread.start()
+        self.world = self.world_ready.result(timeout=120)
+        self.camera_every = cfg.every(cfg.camera_hz)
+        self.state_every = cfg.every(cfg.state_hz)
+        self.clock_every = cfg.every(10.0)
+        k = self.keys
+        self.camera_pubs = {c: self.bus.publisher(k.camera(c)) for c in cfg.cameras}
+        self.state_pub = self.bus.publisher(k.sim_joint_state)
+        self.bus.subscribe(k.sim_joint_command, self.on_joint_command, decode=JointTargets, keep_last=1)
+        self.bus.queryable(k.sim_reset, self.on_reset)
+        self.bus.queryable(k.sim_step, self.on_step, decode="auto")
+        self.bus.queryable(k.sim_scene, self.on_scene)
+        self.bus.queryable(k.sim_ground_truth, self.on_ground_truth)
+        viz.init(self.name)
+        self.wired.set()
+        self.on_world(lambda: self.publish_observations(force_cameras=True))
+
+    def teardown(self) -> None:
+        self.stop_event.set()
+        self.world_thread.join(10)
+
+    def health_details(self) -> dict:
+        return {"mode": self.config.mode, "tick": self.world.tick, "sim_time": round(self.world.time, 4),
+                "renderer": self.world.renderer, "frames_published": self.frames_published}
+
+    # ------------------------------------------------------------------ the world thread
+    def on_world(self, fn, timeout_s: float = 300.0):
+        """Run ``fn()`` on the world thread and return its result (or raise its exception)."""
+        if threading.current_thread() is self.world_thread:
+            return fn()
+        done: Future = Future()
+        self.requests.put((fn, done))
+        return done.result(timeout=timeout_s)
+
+    def run_world(self) -> None:
+        cfg = self.config
+        try:
+            world = SimWorld(cfg.physics_hz, (cfg.width, cfg.height), cfg.renderer)
+            world.reset(make_scene(cfg.task, cfg.split, cfg.seed))
+        except Exception as exc:
+            self.world_ready.set_exception(exc)
+            return
+        self.world = world
+        self.world_ready.set_result(world)
+        try:
+            while not self.wired.is_set() and not self.stop_event.is_set():
+                self._serve_requests(timeout_s=0.05)
+            if cfg.mode == "lockstep":
+                while not self.stop_event.is_set():
+                    self._serve_requests(timeout_s=0.1)
+            else:
+                self._run_realtime()
+        finally:
+            world.close()
+
+    def _serve_requests(self, timeout_s: float) -> None:
+        try:
+            fn, done = self.requests.get(timeout=timeout_s)
+        except queue.Empty:
+            return
+        while True:
+            try:
+                done.set_result(fn())
+            except Exception as exc:
+                done.set_exception(exc)
+            try:
+                fn, done = self.requests.get_nowait()
+            except queue.Empty:
+                return
+
+    def _run_realtime(self) -> None:
+        """Physics paced to the wall clock; requests are served between physics steps."""
+        hz = self.config.physics_hz
+        start_wall, start_tick, resets = time.monotonic(), self.world.tick, self.resets
+        while not self.stop_event.is_set():
+            self._serve_requests(timeout_s=0.0005)
+            if self.resets != resets:  # a reset rewound time: re-anchor the clock
+                start_wall, start_tick, resets = time.monotonic(), self.world.tick, self.resets
+            due = start_tick + int((time.monotonic() - start_wall) * hz)
+            if due - self.world.tick > hz // 4:
+                self.log.warning("physics fell %d ticks behind the wall clock: skipping ahead", due - self.world.tick)
+                start_wall, start_tick = time.monotonic(), self.world.tick
+                continue
+            while self.world.tick < due:
+                self.advance(1)
+
+    def advance(self, steps: int) -> None:
+        """Step physics ``steps`` ticks, publishing whatever falls due on the way (world thread)."""
+        for _ in range(steps):
+            if self.pending_targets is not None:
+                self.world.set_targets(self.pending_targets)
+                self.pending_targets = None
+            self.world.step(1)
+            self.publish_observations()
+
+    def publish_observations(self, force_cameras: bool = False) -> None:
+        tick = self.world.tick
+        if tick % self.state_every == 0 or force_cameras:
+            q, dq = self.world.joint_state()
+            self.state_pub.put(JointState(self.world.time, tick, q, dq))
+        if tick % self.camera_every == 0 or force_cameras:
+            self.publish_cameras()
+        if tick % self.clock_every == 0:
+            self.bus.put(self.keys.sim_clock, {"t": self.world.time, "tick": tick})
+
+    def publish_cameras(self) -> None:
+        seq = self.world.tick // self.camera_every
+        for name, pub in self.camera_pubs.items():
+            img = self.world.render_camera(name)
+            pub.put(CameraFrame(name, seq, self.world.time, img.rgb, img.depth, img.K, img.T_world_camera))
+            self.frames_published += 1
+            if seq % self.config.viz_camera_every == 0:
+                self.log_camera(img)
+
+    def log_camera(self, img) -> None:
+        if not viz.enabled():
+            return
+        t, base = self.world.time, f"world/head/{img.camera}"
+        viz.log_data(base, rr.Transform3D(translation=img.T_world_camera[:3, 3], mat3x3=img.T_world_camera[:3, :3]),
+                     sim_time=t)
+        viz.log_data(base, rr.Pinhole(image_from_camera=img.K, width=img.rgb.shape[1], height=img.rgb.shape[0]),
+                     sim_time=t)
+        viz.log_data(f"{base}/rgb", rr.Image(img.rgb).compress(jpeg_quality=80), sim_time=t)
+        if img.camera == "left":
+            viz.log_data(f"{base}/depth", rr.DepthImage(img.depth, meter=1.0), sim_time=t)
+
+    # ------------------------------------------------------------------ bus handlers
+    def on_joint_command(self, msg: JointTargets, _key: str) -> None:
+        self.pending_targets = msg.position  # applied by the world thread before its next step
+
+    def on_reset(self, req: Request) -> dict:
+        body = req.value
+        task = body.get("task", self.config.task)
+        split = body.get("split", "in")
+        seed = body.get("seed", 0)
+        if task not in tasks():
+            raise RequestError(f"unknown task {task!r}", code="unknown_task", known=sorted(tasks()))
+        if split not in SPLITS:
+            raise RequestError(f"unknown split {split!r}", code="unknown_split", known=list(SPLITS))
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise RequestError(f"seed must be an integer, got {seed!r}")
+        try:
+            scene = make_scene(task, split, seed, body.get("placement"))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise RequestError(f"bad placement: {exc}", code="bad_placement") from exc
+        def reset():
+            self.pending_targets = None
+            self.world.reset(scene)
+            self.resets += 1
+            self.publish_observations(force_cameras=True)
+            return self.scene_info()
+
+        return self.on_world(reset)
+
+    def on_step(self, req: Request):
+        if self.config.mode != "lockstep":
+            raise RequestError("sim/step needs lockstep mode (the sim runs in realtime)", code="wrong_mode")
+        if isinstance(req.value, JointTargets):
+            steps, targets = req.value.steps, req.value.position
+        elif isinstance(req.value, dict):
+            steps, targets = req.value.get("steps", 1), None
+        else:
+            raise RequestError("sim/step takes JSON {\"steps\": n} or a joint_targets message")
+        if not isinstance(steps, int) or not 0 <= steps <= MAX_STEPS_PER_REQUEST:
+            raise RequestError(f"steps must be an integer in [0, {MAX_STEPS_PER_REQUEST}], got {steps!r}")
+        def step():
+            if targets is not None:
+                try:
+                    self.world.set_targets(targets)
+                except ValueError as exc:
+                    raise RequestError(str(exc), code="bad_targets") from exc
+            self.advance(steps)
+            q, dq = self.world.joint_state()
+            return JointState(self.world.time, self.world.tick, q, dq)
+
+        return self.on_world(step)
+
+    def on_scene(self, _req: Request) -> dict:
+        return self.on_world(self.scene_info)
+
+    def scene_info(self) -> dict:
+        cfg, w = self.config, self.world
+        return {"mode": cfg.mode, "physics_hz": cfg.physics_hz, "camera_hz": cfg.camera_hz,
+                "cameras": cfg.cameras, "size": [cfg.width, cfg.height], "tick": w.tick, "time": w.time,
+                "scene": w.scene.to_json()}
+
+    def on_ground_truth(self, _req: Request) -> dict:
+        return self.on_world(lambda: {"tick": self.world.tick, "time": self.world.time, "frame": "world",
+                                      "objects": self.world.object_poses()})
+
+
+if __name__ == "__main__":
+    main_for(SimNode)

@@ -1,0 +1,219 @@
+"""The PyBullet twin: the dual-arm robot, a task scene, joint control and the head cameras.
+
+Pure core (no Zenoh): the sim node wires it to the bus. One :class:`SimWorld` owns one PyBullet
+client in DIRECT mode. Time advances only in :meth:`SimWorld.step`, with a fixed time step and
+deterministic contact ordering, so the same scene and the same command sequence give the same
+trajectory bit for bit.
+
+Joint control: every canonical joint (12 arm joints, 12 hand actuators) runs PyBullet's
+position controller with its published effort and velocity limits. The 12 coupled hand joints
+follow their actuator through gear constraints solved with the contacts (the hand closes as
+one linkage, and a blocked finger stays coupled), their own motors switched off.
+"""
+
+from __future__ import annotations
+
+import logging
+import pkgutil
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+import pybullet_data
+
+from services.sim import scene_loader
+from services.sim.camera import render
+from shared.objects.scenes import Scene
+from shared.robot import description as d
+from shared.robot.urdf import URDF_PATH
+
+# Hand links get rubber-like fingertip friction; objects carry their own (catalog).
+HAND_FRICTION = 1.5
+ARM_POSITION_GAIN = 0.3
+HAND_POSITION_GAIN = 0.5
+GEAR_MAX_FORCE = 50.0
+log = logging.getLogger("ofa.sim")
+
+
+@dataclass(frozen=True)
+class CameraImage:
+    camera: str
+    rgb: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    T_world_camera: np.ndarray
+
+
+class SimWorld:
+    def __init__(self, physics_hz: int = 240, camera_size: tuple[int, int] = d.HEAD_CAMERA.default_size,
+                 renderer: str = "auto"):
+        self.physics_hz = physics_hz
+        self.dt = 1.0 / physics_hz
+        self.camera_size = camera_size
+        self.K = d.camera_intrinsics(*camera_size)
+        self.client = p.connect(p.DIRECT)
+        self.renderer = self._load_renderer(renderer)
+        self.scene: Scene | None = None
+        self.bodies: dict[str, int] = {}
+        self.tick = 0
+        self._textures: dict = {}
+        self._targets = d.initial_configuration()
+
+    def _load_renderer(self, choice: str) -> str:
+        """EGL (OpenGL, Mesa's software rasterizer without a GPU) renders the head camera ~4x
+        faster than TinyRenderer here; it must be loaded before any body exists."""
+        if choice not in ("auto", "egl", "tiny"):
+            raise ValueError(f"renderer must be auto, egl or tiny, got {choice!r}")
+        if choice in ("auto", "egl"):
+            plugin = pkgutil.get_loader("eglRenderer")
+            if plugin is not None and p.loadPlugin(plugin.get_filename(), "_eglRendererPlugin",
+                                                   physicsClientId=self.client) >= 0:
+                return "egl"
+            if choice == "egl":
+                raise RuntimeError("the EGL renderer plugin did not load (libEGL missing?)")
+            log.warning("EGL renderer unavailable: using TinyRenderer (slower)")
+        return "tiny"
+
+    # ------------------------------------------------------------------ lifecycle
+    def close(self) -> None:
+        if self.client is not None and p.isConnected(self.client):
+            p.disconnect(self.client)
+        self.client = None
+
+    def reset(self, scene: Scene, q0: np.ndarray | None = None) -> None:
+        """Load ``scene`` from scratch with the robot at ``q0`` (default: the initial pose)."""
+        c = self.client
+        p.resetSimulation(physicsClientId=c)
+        self._textures = {}  # texture ids die with resetSimulation
+        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=100,
+                                    deterministicOverlappingPairs=1, physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.loadURDF(str(pybullet_data.getDataPath() + "/plane.urdf"), physicsClientId=c)
+        self.robot = p.loadURDF(str(URDF_PATH), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                                physicsClientId=c)
+        self._index_robot()
+        self._couple_hands()
+        self.bodies = scene_loader.load_scene(c, scene, self._textures)
+        self.scene = scene
+        self.lighting = scene_loader.camera_lighting(scene.lighting)
+        self.tick = 0
+        q0 = d.initial_configuration() if q0 is None else np.asarray(q0, dtype=np.float64)
+        self.teleport(q0)
+
+    def _index_robot(self) -> None:
+        c, r = self.client, self.robot
+        infos = [p.getJointInfo(r, i, physicsClientId=c) for i in range(p.getNumJoints(r, physicsClientId=c))]
+        self.joint_ids = {info[1].decode(): info[0] for info in infos}
+        self.link_ids = {info[12].decode(): info[0] for info in infos}
+        self.canonical_ids = [self.joint_ids[n] for n in d.CANONICAL_JOINT_NAMES]
+        self._forces = [d.joint_limits(n).effort for n in d.CANONICAL_JOINT_NAMES]
+        self._gains = [ARM_POSITION_GAIN if n.split("_")[1] == "joint" else HAND_POSITION_GAIN
+                       for n in d.CANONICAL_JOINT_NAMES]
+        for name, jid in zip(d.CANONICAL_JOINT_NAMES, self.canonical_ids):
+            p.changeDynamics(r, jid, maxJointVelocity=d.joint_limits(name).velocity, physicsClientId=c)
+        for side in d.SIDES:
+            for name in d.all_hand_joint_names(side):
+                p.changeDynamics(r, self.link_ids[d.hand_link_name(name)], lateralFriction=HAND_FRICTION,
+                                 physicsClientId=c)
+
+    def _couple_hands(self) -> None:
+        """Gear constraints: the solver holds q_act + ratio·q_child = target, so for
+        q_child = m·q_act + off the ratio is -1/m and the target -off/m."""
+        c, r = self.client, self.robot
+        self._coupled: list[tuple[int, int, float, float]] = []
+        for side in d.SIDES:
+            for joint in d.hand_joints(side):
+                if joint.coupling is None:
+                    continue
+                child = self.joint_ids[f"{side}_{joint.name}"]
+                actuator = self.joint_ids[f"{side}_{joint.coupling.actuator}"]
+                p.setJointMotorControl2(r, child, p.VELOCITY_CONTROL, force=0, physicsClientId=c)
+                gear = p.createConstraint(r, actuator, r, child, p.JOINT_GEAR, [0, 0, 1], [0, 0, 0], [0, 0, 0],
+                                          physicsClientId=c)
+                m, off = joint.coupling.multiplier, joint.coupling.offset
+                p.changeConstraint(gear, gearRatio=-1.0 / m, erp=0.8, relativePositionTarget=-off / m,
+                                   maxForce=GEAR_MAX_FORCE, physicsClientId=c)
+                self._coupled.append((actuator, child, m, off))
+
+    # ------------------------------------------------------------------ control
+    def teleport(self, q: np.ndarray) -> None:
+        """Put the canonical joints (and their coupled joints) at ``q`` at rest; targets = q."""
+        c, r = self.client, self.robot
+        q = self._checked(q)
+        for jid, value in zip(self.canonical_ids, q):
+            p.resetJointState(r, jid, float(value), 0.0, physicsClientId=c)
+        by_id = dict(zip(self.canonical_ids, q))
+        for actuator, child, m, off in self._coupled:
+            p.resetJointState(r, child, m * by_id[actuator] + off, 0.0, physicsClientId=c)
+        self.set_targets(q)
+
+    def set_targets(self, q: np.ndarray) -> None:
+        """Position targets for the 24 canonical joints (clipped to the joint limits)."""
+        q = np.clip(self._checked(q), d.POSITION_LOWER, d.POSITION_UPPER)
+        self._targets = q
+        p.setJointMotorControlArray(
+            self.robot, self.canonical_ids, p.POSITION_CONTROL, targetPositions=q.tolist(),
+            forces=self._forces, positionGains=self._gains, physicsClientId=self.client)
+
+    @staticmethod
+    def _checked(q) -> np.ndarray:
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (d.CANONICAL_DOF,):
+            raise ValueError(f"expected {d.CANONICAL_DOF} joint values, got shape {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError("joint targets must be finite")
+        return q
+
+    @property
+    def targets(self) -> np.ndarray:
+        return self._targets.copy()
+
+    def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            p.stepSimulation(physicsClientId=self.client)
+        self.tick += n
+
+    @property
+    def time(self) -> float:
+        return self.tick * self.dt
+
+    # ------------------------------------------------------------------ observation
+    def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(positions, velocities) of the canonical joints."""
+        states = p.getJointStates(self.robot, self.canonical_ids, physicsClientId=self.client)
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+    def hand_joint_positions(self, side: str) -> dict[str, float]:
+        """All 12 joints of one hand (actuated + coupled), as measured."""
+        names = d.all_hand_joint_names(side)
+        states = p.getJointStates(self.robot, [self.joint_ids[n] for n in names], physicsClientId=self.client)
+        return {n: s[0] for n, s in zip(names, states)}
+
+    def link_pose(self, link: str) -> np.ndarray:
+        """World pose (4x4) of a robot link frame (URDF link frame, not its inertial frame)."""
+        state = p.getLinkState(self.robot, self.link_ids[link], computeForwardKinematics=True,
+                               physicsClientId=self.client)
+        T = np.eye(4)
+        T[:3, :3] = np.array(p.getMatrixFromQuaternion(state[5])).reshape(3, 3)
+        T[:3, 3] = state[4]
+        return T
+
+    def object_poses(self) -> dict[str, dict]:
+        """Ground truth: every scene object's mesh-frame pose in world (evaluation only)."""
+        out = {}
+        for name, body in self.bodies.items():
+            if name == "table":
+                continue
+            pos, quat = scene_loader.object_pose(self.client, body)
+            out[name] = {"position": pos.tolist(), "quaternion_xyzw": quat.tolist()}
+        return out
+
+    def render_camera(self, camera: str) -> CameraImage:
+        """Render ``left`` or ``right`` of the head stereo pair at the current state."""
+        frame = {"left": d.HEAD_CAMERA_LEFT, "right": d.HEAD_CAMERA_RIGHT}[camera]
+        T = self.link_pose(frame)
+        w, h = self.camera_size
+        engine = p.ER_BULLET_HARDWARE_OPENGL if self.renderer == "egl" else p.ER_TINY_RENDERER
+        rgb, depth = render(self.client, self.K, T, w, h, lighting=self.lighting,
+                            near=0.05, far=d.HEAD_CAMERA.max_depth, renderer=engine)
+        return CameraImage(camera, rgb, depth, self.K, T)

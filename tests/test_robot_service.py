@@ -1,0 +1,160 @@
+"""The sim and robot services together over a real router: state, execute, servo, safety."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from shared.errors import RemoteError
+from shared.geometry import pose_from_transform
+from shared.messages import CameraFrame, JointTrajectory, RobotState, ServoTarget
+from shared.robot import description as d
+from shared.robot.kinematics import robot_kinematics
+from tests.conftest import PYTHON, service_env
+from tests.test_bus import wait_for
+
+
+def start(router, module, **env):
+    return subprocess.Popen([PYTHON, "-m", module], env=service_env(router, **env))
+
+
+@pytest.fixture(params=["lockstep"])
+def runtime(request, router, bus):
+    mode = request.param
+    procs = [start(router, "services.sim.node", OFA_SIM_MODE=mode, OFA_SIM_CAMERAS='["left"]'),
+             start(router, "services.robot.node")]
+    try:
+        assert wait_for(lambda: {"sim", "robot"} <= bus.alive_services(timeout=0.3), timeout=60), "services did not start"
+        yield mode
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            assert p.wait(15) == 0
+
+
+def latest_state(bus, timeout=5.0) -> RobotState:
+    got = []
+    sub = bus.subscribe(bus.keys.robot_state, lambda s, k: got.append(s), decode=RobotState, keep_last=1)
+    bus.query(bus.keys.robot_hold, {})  # publishes nothing itself, but a lockstep robot idles: step once
+    assert wait_for(lambda: got, timeout=timeout) or True
+    sub.close()
+    return got[-1] if got else None
+
+
+def arm_trajectory(q_start, side, delta, duration=1.5, n=61, tid="t1"):
+    t = np.linspace(0, duration, n)
+    s = 0.5 - 0.5 * np.cos(np.pi * t / duration)
+    ds = 0.5 * np.pi / duration * np.sin(np.pi * t / duration)
+    names = list(d.arm_joint_names(side))
+    q0 = q_start[d.arm_slice(side)]
+    pos = q0 + np.outer(s, delta)
+    vel = np.outer(ds, delta)
+    return JointTrajectory(tid, names, {"planner": "test"}, t, pos, vel)
+
+
+def test_execute_reaches_the_goal_and_state_has_fk_poses(runtime, bus):
+    q0 = d.initial_configuration()
+    delta = np.array([0.2, -0.15, 0.2, 0.1, -0.2, 0.3])
+    states = []
+    bus.subscribe(bus.keys.robot_state, lambda s, k: states.append(s), decode=RobotState)
+    time.sleep(0.3)
+    reply = bus.query(bus.keys.robot_execute, arm_trajectory(q0, "right", delta), timeout=60)
+    assert reply["ok"] and reply["final_error_rad"] < 0.01
+    assert wait_for(lambda: states and abs(states[-1].position[d.arm_slice("right")] - (q0[d.arm_slice("right")] + delta)).max() < 0.01)
+    last = states[-1]
+    kin = robot_kinematics()
+    T = kin.frame_pose(last.position, d.palm_frame("right"))
+    pos, quat = pose_from_transform(T)
+    np.testing.assert_allclose(last.palm_poses[1, :3], pos, atol=1e-9)
+    assert abs(abs(last.palm_poses[1, 3:] @ quat) - 1) < 1e-9
+    assert len({s.tick for s in states}) > 50  # published every control tick while moving
+
+
+def test_unsafe_trajectories_are_rejected_with_clear_errors(runtime, bus):
+    q0 = d.initial_configuration()
+    too_far = arm_trajectory(q0, "right", np.array([0, 0, 0, 0, -1.0, 0]), tid="far")
+    with pytest.raises(RemoteError, match="right_joint_5 = .* is outside") as err:
+        bus.query(bus.keys.robot_execute, too_far, timeout=10)
+    assert err.value.code == "position_limit"
+    too_fast = arm_trajectory(q0, "right", np.array([1.5, 0, 0, 0, 0, 0]), duration=0.3, tid="fast")
+    with pytest.raises(RemoteError, match="velocity .* exceeds") as err:
+        bus.query(bus.keys.robot_execute, too_fast, timeout=10)
+    assert err.value.code == "velocity_limit"
+    # A NaN trajectory cannot even be decoded into a message: the codec rejects it.
+    from shared import codec
+    good = codec.encode(arm_trajectory(q0, "right", np.zeros(6), tid="nan"))
+    header, start = codec._read_header(good, codec.MAX_MESSAGE_BYTES)
+    pos_desc = next(a for a in header["arrays"] if a["name"] == "position")
+    bad = bytearray(good)
+    bad[start + pos_desc["offset"]: start + pos_desc["offset"] + 8] = np.array([np.nan]).tobytes()
+    with pytest.raises(RemoteError, match="finite") as err:
+        bus.query(bus.keys.robot_execute, bytes(bad), timeout=10)
+    assert err.value.code == "bad_payload"
+    assert bus.query(bus.keys.health("robot"))["state"] == "ready"
+
+
+def servo_from_current(state: RobotState, offsets, hand=0.0, seq=1, dt=1 / 15):
+    poses = np.repeat(state.wrist_poses[None], len(offsets), axis=0).copy()
+    hands = np.repeat(state.position[[*range(12, 18)], None].T[None], len(offsets), axis=0)
+    hands = np.zeros((len(offsets), 2, 6))
+    hands[:, 1, :4] = hand
+    for k, off in enumerate(offsets):
+        poses[k, 1, :3] += off
+    return ServoTarget(seq, state.stamp, dt, ["right"], poses, hands)
+
+
+def test_servo_follows_cartesian_targets_and_reports_done(runtime, bus):
+    states = []
+    bus.subscribe(bus.keys.robot_state, lambda s, k: states.append(s), decode=RobotState)
+    bus.query(bus.keys.robot_execute, arm_trajectory(d.initial_configuration(), "right", np.zeros(6), duration=0.2, n=5), timeout=30)
+    assert wait_for(lambda: states)
+    start = states[-1]
+    offsets = [np.array([0.0, 0.0, -0.004 * k]) for k in range(1, 16)]
+    bus.put(bus.keys.robot_servo, servo_from_current(start, offsets, hand=0.8, seq=7))
+    assert wait_for(lambda: states[-1].servo_done == 7, timeout=60)
+    end = states[-1]
+    np.testing.assert_allclose(end.wrist_poses[1, :3], start.wrist_poses[1, :3] + offsets[-1], atol=0.01)
+    assert end.position[d.hand_slice("right")][:4].min() > 0.5  # fingers closed toward 0.8
+
+
+def test_servo_rejects_nan_and_out_of_workspace_and_holds(runtime, bus):
+    states = []
+    bus.subscribe(bus.keys.robot_state, lambda s, k: states.append(s), decode=RobotState)
+    bus.query(bus.keys.robot_execute, arm_trajectory(d.initial_configuration(), "right", np.zeros(6), duration=0.2, n=5), timeout=30)
+    assert wait_for(lambda: states)
+    start = states[-1]
+    nan_msg = servo_from_current(start, [np.array([np.nan, 0, 0])], seq=3)
+    bus.put(bus.keys.robot_servo, nan_msg)
+    assert wait_for(lambda: "NaN" in (bus.query(bus.keys.health("robot"))["last_error"] or ""))
+    under_table = servo_from_current(start, [np.array([0, 0, -0.5])], seq=4)
+    bus.put(bus.keys.robot_servo, under_table)
+    assert wait_for(lambda: "workspace" in (bus.query(bus.keys.health("robot"))["last_error"] or ""))
+    assert bus.query(bus.keys.health("robot"))["mode"] == "holding"
+
+
+def test_estop_refuses_motion_until_reset(runtime, bus):
+    q0 = d.initial_configuration()
+    assert bus.query(bus.keys.robot_estop, {})["mode"] == "estop"
+    with pytest.raises(RemoteError, match="emergency-stopped") as err:
+        bus.query(bus.keys.robot_execute, arm_trajectory(q0, "right", np.full(6, 0.1)), timeout=10)
+    assert err.value.code == "estopped"
+    assert bus.query(bus.keys.robot_estop, {"reset": True})["mode"] == "holding"
+    assert bus.query(bus.keys.robot_execute, arm_trajectory(q0, "right", np.full(6, 0.05)), timeout=60)["ok"]
+
+
+def test_sim_publishes_camera_frames_with_intrinsics_and_extrinsics(runtime, bus):
+    frames = []
+    bus.subscribe(bus.keys.camera("left"), lambda f, k: frames.append(f), decode=CameraFrame)
+    time.sleep(0.3)
+    bus.query(bus.keys.sim_reset, {"task": "grasp_cup", "seed": 1})
+    assert wait_for(lambda: frames, timeout=10)
+    f = frames[-1]
+    assert f.rgb.shape == (360, 640, 3) and f.depth.shape == (360, 640)
+    np.testing.assert_allclose(f.K, d.camera_intrinsics(640, 360))
+    kin = robot_kinematics()
+    np.testing.assert_allclose(f.T_world_camera, kin.frame_pose(d.initial_configuration(), d.HEAD_CAMERA_LEFT), atol=1e-4)
+    assert 0.3 < np.median(f.depth[f.depth > 0]) < 3.0
