@@ -98,3 +98,31 @@ services:
       timeout: 5s
       retries: 3
       start_period: 60s
+  perception:
+    image: ofa-runtime:latest
+    command:
+    - python
+    - -m
+    - services.perception.node
+    environment:
+      OFA_ZENOH_CONNECT: tcp/router:7447
+      OFA_ZENOH_USER: perception
+      OFA_ZENOH_PASSWORD: perception-dev
+      OFA_ROBOT: ${OFA_ROBOT:-sim0}
+      OFA_RUN_ID: ${OFA_RUN_ID:-compose}
+      OFA_RERUN_URL: rerun+http://viewer:9876/proxy
+    depends_on:
+    - router
+    - viewer
+    - sim
+    restart: on-failure
+    healthcheck:
+      test:
+      - CMD
+      - ofa
+      - health
+      - perception
+      interval: 5s
+      timeout: 5s
+      retries: 3
+      start_period: 60s

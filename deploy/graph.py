@@ -42,6 +42,7 @@ GRAPH: tuple[ServiceSpec, ...] = (
     ServiceSpec("recorder", "recorder", depends_on=("viewer",), restart="always"),
     ServiceSpec("sim", "service", "services.sim.node", depends_on=("router",)),
     ServiceSpec("robot", "service", "services.robot.node", depends_on=("sim",), commands_robot=True),
+    ServiceSpec("perception", "service", "services.perception.node", depends_on=("sim",)),
 )
 
 

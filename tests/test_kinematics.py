@@ -296,7 +296,7 @@ def test_initial_pose_raises_the_hands_above_the_near_table_edge(kin):
     for side in d.SIDES:
         arm = d.arm_slice(side)
         clearance = np.minimum(q[arm] - d.POSITION_LOWER[arm], d.POSITION_UPPER[arm] - q[arm])
-        assert np.all(clearance > math.radians(30))
+        assert np.all(clearance > math.radians(24))
         palm = kin.frame_pose(q, d.palm_frame(side))[:3, 3]
         assert TABLE.x_min <= palm[0] <= WORK_AREA.x_min + 0.01
         assert palm[2] >= TABLE.top_z + 0.15
@@ -305,6 +305,32 @@ def test_initial_pose_raises_the_hands_above_the_near_table_edge(kin):
                  *(d.hand_link_name(n) for n in d.all_hand_joint_names(side))]
         lowest = min(pose[2, 3] for pose in kin.frame_poses(q, links).values())
         assert lowest > TABLE.top_z + 0.10
+
+
+def test_initial_pose_keeps_the_placement_rectangles_in_view(kin):
+    """No hand or forearm point projects into the image region of any task's rectangles."""
+    from matplotlib.path import Path as Polygon
+    from scipy.spatial import ConvexHull
+
+    from shared.objects.scenes import task_spec, tasks
+
+    q = d.initial_configuration()
+    K = d.camera_intrinsics()
+    camera = kin.frame_pose(q, d.HEAD_CAMERA_LEFT)
+    corners = []
+    for name in tasks():
+        spec = task_spec(name)
+        for rect in (spec.collection, spec.position_test):
+            for x in rect.x:
+                for y in rect.y:
+                    corners += [(x, y, TABLE.top_z), (x, y, TABLE.top_z + 0.20)]
+    region = project(K, camera, np.array(corners))
+    region = Polygon(region[ConvexHull(region).vertices])
+    for side in d.SIDES:
+        links = [*(d.arm_link_name(side, i) for i in range(3, 7)), d.palm_frame(side),
+                 *(d.fingertip_frame(side, f) for f in d.FINGERTIPS)]
+        points = np.array([pose[:3, 3] for pose in kin.frame_poses(q, links).values()])
+        assert not region.contains_points(project(K, camera, points)).any(), side
 
 
 def project(K, T_world_camera, points) -> np.ndarray:

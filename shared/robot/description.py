@@ -483,12 +483,14 @@ def camera_intrinsics(width: int = HEAD_CAMERA.default_size[0],
 
 
 # ---------------------------------------------------------------------------------------------
-# Initial pose (teleoperation start): hands raised 20 cm above the table, 10 cm in from its near
-# edge, palms down, fingers pointing 75 degrees in from forward, hands open; 40 degrees or more
-# from every joint limit. The left arm mirrors the right (q1, q4, q6 change sign).
+# Initial pose (teleoperation start): hands raised 20 cm above the table at its sides, palms at
+# (0.30, ±0.45, 0.95), palms down, fingers turned 30 degrees in from forward, hands open; 25
+# degrees or more from every joint limit. Out at the sides, the arms leave the head camera's view
+# of every task's placement rectangles clear (perception locates the object from this pose).
+# The left arm mirrors the right (q1, q4, q6 change sign).
 # ---------------------------------------------------------------------------------------------
 
-_INITIAL_RIGHT_ARM_DEG = (-94.8, 89.8, -82.4, 12.2, -84.2, 60.7)
+_INITIAL_RIGHT_ARM_DEG = (-80.0, 105.0, -45.1, 20.0, -96.6, 67.4)
 
 
 def _mirrored_arm(q) -> tuple[float, ...]:
