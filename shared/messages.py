@@ -144,23 +144,27 @@ class JointTrajectory:
 
 @message("servo_target", version=1)
 class ServoTarget:
-    """Cartesian targets streamed to the robot (policy → robot): a short sequence at ``dt``.
+    """Cartesian targets streamed to the robot (policy or expert → robot): a sequence at ``dt``.
 
-    ``wrist_poses`` (K, 2, 7) rows left/right (xyz + quaternion xyzw, ``world``) and ``hands``
-    (K, 2, 6) finger actuator targets in radians (Inspire order); ``sides`` says which arms
-    move (the other holds). In realtime the robot follows the sequence in time; in lockstep it
-    executes all K steps and then reports ``servo_done = seq``.
+    ``poses`` (K, 2, 7): rows left/right, position xyz + quaternion xyzw in ``world``, of each
+    hand's ``frame`` ("palm", the policy's frame, or "wrist", the flange); ``hands`` (K, 2, 6)
+    finger actuator targets in radians (Inspire order). ``sides`` says which arms move (the
+    other holds). In realtime the robot follows the sequence in time; in lockstep it executes
+    all K steps and then reports ``servo_done = seq`` in its state.
     """
 
     seq: int
     stamp: float
     dt: float
+    frame: str
     sides: list
-    wrist_poses: np.ndarray
+    poses: np.ndarray
     hands: np.ndarray
 
     def __post_init__(self):
-        _check_shape("wrist_poses", self.wrist_poses, (None, 2, 7))
-        _check_shape("hands", self.hands, (self.wrist_poses.shape[0], 2, 6))
+        _check_shape("poses", self.poses, (None, 2, 7))
+        _check_shape("hands", self.hands, (self.poses.shape[0], 2, 6))
+        _require(self.poses.shape[0] >= 1, "a servo target needs at least one step")
         _require(self.dt > 0, f"dt must be > 0, got {self.dt}")
+        _require(self.frame in ("palm", "wrist"), f"frame must be palm or wrist, got {self.frame!r}")
         _require(set(self.sides) <= {"left", "right"} and len(self.sides) > 0, f"bad sides {self.sides}")

@@ -98,13 +98,13 @@ def test_unsafe_trajectories_are_rejected_with_clear_errors(runtime, bus):
 
 
 def servo_from_current(state: RobotState, offsets, hand=0.0, seq=1, dt=1 / 15):
-    poses = np.repeat(state.wrist_poses[None], len(offsets), axis=0).copy()
-    hands = np.repeat(state.position[[*range(12, 18)], None].T[None], len(offsets), axis=0)
+    """Palm targets: the current right palm moved by ``offsets``, right fingers to ``hand``."""
+    poses = np.repeat(state.palm_poses[None], len(offsets), axis=0).copy()
     hands = np.zeros((len(offsets), 2, 6))
     hands[:, 1, :4] = hand
     for k, off in enumerate(offsets):
         poses[k, 1, :3] += off
-    return ServoTarget(seq, state.stamp, dt, ["right"], poses, hands)
+    return ServoTarget(seq, state.stamp, dt, "palm", ["right"], poses, hands)
 
 
 def test_servo_follows_cartesian_targets_and_reports_done(runtime, bus):
@@ -117,7 +117,7 @@ def test_servo_follows_cartesian_targets_and_reports_done(runtime, bus):
     bus.put(bus.keys.robot_servo, servo_from_current(start, offsets, hand=0.8, seq=7))
     assert wait_for(lambda: states[-1].servo_done == 7, timeout=60)
     end = states[-1]
-    np.testing.assert_allclose(end.wrist_poses[1, :3], start.wrist_poses[1, :3] + offsets[-1], atol=0.01)
+    np.testing.assert_allclose(end.palm_poses[1, :3], start.palm_poses[1, :3] + offsets[-1], atol=0.01)
     assert end.position[d.hand_slice("right")][:4].min() > 0.5  # fingers closed toward 0.8
 
 

@@ -129,8 +129,8 @@ class RobotController:
 
     def _servo_target(self, t: float, q_measured: np.ndarray) -> np.ndarray:
         sv = self.servo
-        k = min(int((t - sv.t0) / sv.msg.dt + 1e-9), len(sv.msg.wrist_poses) - 1)
-        if t - sv.t0 > len(sv.msg.wrist_poses) * sv.msg.dt + self.stale_after_s:
+        k = min(int((t - sv.t0) / sv.msg.dt + 1e-9), len(sv.msg.poses) - 1)
+        if t - sv.t0 > len(sv.msg.poses) * sv.msg.dt + self.stale_after_s:
             self.hold(q_measured, "servo stream went stale: holding")
             return self.hold_q.copy()
         return self.servo_step_target(k, self.last_target)
@@ -141,9 +141,10 @@ class RobotController:
         target = np.array(q_seed, dtype=np.float64)
         for side in sv.msg.sides:
             row = d.SIDES.index(side)
-            pose = sv.msg.wrist_poses[k, row]
+            pose = sv.msg.poses[k, row]
+            frame = d.palm_frame(side) if sv.msg.frame == "palm" else d.wrist_frame(side)
             result = self.kinematics.solve_ik(side, transform_from_pose(pose[:3], pose[3:]), target,
-                                              frame=d.wrist_frame(side), options=SERVO_IK)
+                                              frame=frame, options=SERVO_IK)
             # An unreachable target still yields the closest pose: follow it, and say so.
             if not result.success:
                 self.last_error = f"servo IK ({side}): {result.reason}"

@@ -195,7 +195,7 @@ class RobotNode(Service):
     def _run_lockstep_servo(self, msg: ServoTarget) -> None:
         controls_per_step = max(1, round(msg.dt / self.control_dt))
         last = self.controller.last_target if self.controller.last_target is not None else self.driver.latest().position
-        for k in range(len(msg.wrist_poses)):
+        for k in range(len(msg.poses)):
             with self.state_lock:
                 if self.controller.servo is None or self.controller.servo.msg is not msg:
                     return  # stopped (hold / estop) or superseded

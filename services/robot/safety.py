@@ -25,13 +25,13 @@ class SafetyError(OfaError):
 
 @dataclass(frozen=True)
 class Workspace:
-    """Where the wrists may be commanded to (world, m): in front of the robot, above the floor,
-    and above the table top wherever the table is below."""
+    """Where the hands (palm or wrist frame) may be commanded to (world, m): in front of the
+    robot, above the floor, and above the table top wherever the table is below."""
 
     x: tuple[float, float] = (-0.20, TABLE.x_max + 0.10)
     y: tuple[float, float] = (-0.90, 0.90)
     z: tuple[float, float] = (0.30, 1.90)
-    table_clearance: float = 0.02   # the flange stays this far above the table top
+    table_clearance: float = 0.005  # the commanded frame stays this far above the table top
 
     def violation(self, position: np.ndarray) -> str | None:
         x, y, z = position
@@ -80,16 +80,16 @@ def check_trajectory(traj: JointTrajectory) -> np.ndarray:
 
 
 def check_servo(msg: ServoTarget) -> None:
-    check_finite("servo wrist poses", msg.wrist_poses)
+    check_finite("servo poses", msg.poses)
     check_finite("servo hand targets", msg.hands)
     for side in msg.sides:
         row = d.SIDES.index(side)
-        for k, pose in enumerate(msg.wrist_poses[:, row]):
+        for k, pose in enumerate(msg.poses[:, row]):
             if abs(np.linalg.norm(pose[3:]) - 1.0) > 1e-3:
-                raise SafetyError(f"{side} wrist quaternion {k} is not a unit quaternion", code="bad_quaternion")
+                raise SafetyError(f"{side} {msg.frame} quaternion {k} is not a unit quaternion", code="bad_quaternion")
             problem = WORKSPACE.violation(pose[:3])
             if problem:
-                raise SafetyError(f"{side} wrist target {k} leaves the workspace: {problem}", code="workspace")
+                raise SafetyError(f"{side} {msg.frame} target {k} leaves the workspace: {problem}", code="workspace")
 
 
 def clamp_step(q_target: np.ndarray, q_previous: np.ndarray, dt: float) -> np.ndarray:
