@@ -6,7 +6,8 @@
 ΔR, Δt are static per object *category* and live as data in
 `shared/objects/pre_manipulation.json`: each candidate gives the palm pose at the grasp in the
 object frame (`position`, palm `normal` = palm z, `fingers` = palm x) and a `standoff`; the
-pre-manipulation pose is that palm pose moved `standoff` back along -normal, so the final
+pre-manipulation pose is that palm pose moved `standoff` back along -normal (or by an explicit
+`retreat` vector, e.g. back and a little up where the grasp is low), so the final
 approach, the grasp and the lift stay the learned policy's job. With ΔT = [ΔR | Δt_o] the offset
 in the object frame, Eq. 1 is ``T_m = T_o · ΔT``: ``R_m = R_o ΔR`` (⊕ is the update on SO(3)
 applied in the object frame) and ``t_m = t_o + R_o Δt_o`` (the paper's Δt is the offset
@@ -60,6 +61,12 @@ class HandOffset:
     position: np.ndarray    # (3,) palm origin, object frame, m
     rotation: np.ndarray    # (3, 3) palm axes (columns x = fingers, y = z × x, z = normal)
     standoff: float         # m, back along -normal
+    retreat: np.ndarray | None = None   # (3,) object frame: T_m = grasp + retreat (default -standoff·normal)
+
+    @property
+    def offset(self) -> np.ndarray:
+        """Where T_m's origin is relative to the grasp's, in the object frame."""
+        return -self.standoff * self.rotation[:, 2] if self.retreat is None else self.retreat
 
     @property
     def grasp(self) -> np.ndarray:
@@ -73,7 +80,7 @@ class HandOffset:
     def delta(self) -> np.ndarray:
         """ΔT of the pre-manipulation pose (4x4, object frame): the grasp moved back."""
         T = self.grasp
-        T[:3, 3] = self.position - self.standoff * self.rotation[:, 2]
+        T[:3, 3] = self.position + self.offset
         return T
 
     def mirrored(self) -> "HandOffset":
@@ -83,7 +90,8 @@ class HandOffset:
         finger)."""
         x = _MIRROR @ self.rotation[:, 0]
         z = _MIRROR @ self.rotation[:, 2]
-        return HandOffset(_MIRROR @ self.position, _axes(x, z), self.standoff)
+        retreat = None if self.retreat is None else _MIRROR @ self.retreat
+        return HandOffset(_MIRROR @ self.position, _axes(x, z), self.standoff, retreat)
 
 
 @dataclass(frozen=True)
@@ -147,7 +155,13 @@ def _offset_from_json(data: dict, default_standoff: float, where: str) -> HandOf
     standoff = float(data.get("standoff", default_standoff))
     if not 0.0 <= standoff <= 0.3:
         raise ValueError(f"{where}: standoff {standoff} m is outside 0 … 0.3 m")
-    return HandOffset(position, _axes(fingers, normal), standoff)
+    retreat = None
+    if "retreat" in data:
+        retreat = np.asarray(data["retreat"], dtype=np.float64)
+        if retreat.shape != (3,) or not np.all(np.isfinite(retreat)) or retreat @ normal >= 0:
+            raise ValueError(f"{where}: retreat must be 3 finite numbers leading away from the palm's side")
+        standoff = float(-retreat @ normal)
+    return HandOffset(position, _axes(fingers, normal), standoff, retreat)
 
 
 def _turns_from_json(data: dict | None, where: str) -> Turns:
@@ -222,8 +236,10 @@ def candidate_specs(category: str, hands: Iterable[str] | None = None) -> list[C
 
 def pre_manipulation_pose(T_object, delta) -> np.ndarray:
     """Eq. 1: ``T_m = [R_o ΔR | t_o + R_o Δt_o]`` = T_o · ΔT (4x4 in, 4x4 out)."""
-    T_object = _checked_pose(T_object)
-    delta = np.asarray(delta, dtype=np.float64)
+    return _eq1(_checked_pose(T_object), np.asarray(delta, dtype=np.float64))
+
+
+def _eq1(T_object: np.ndarray, delta: np.ndarray) -> np.ndarray:
     R_o, t_o = T_object[:3, :3], T_object[:3, 3]
     T = np.eye(4)
     T[:3, :3] = R_o @ delta[:3, :3]
@@ -356,8 +372,8 @@ def pre_manipulation_variants(T_object, spec: CandidateSpec, symmetry=None, *,
         T_sym[:3, :3] = T_object[:3, :3] @ S
         for turn in spec.turns.angles:
             T_turn = spec.turns.transform(turn)
-            poses = {side: pre_manipulation_pose(T_sym, T_turn @ off.delta) for side, off in spec.hands.items()}
-            grasps = {side: pre_manipulation_pose(T_sym, T_turn @ off.grasp) for side, off in spec.hands.items()}
+            poses = {side: _eq1(T_sym, T_turn @ off.delta) for side, off in spec.hands.items()}
+            grasps = {side: _eq1(T_sym, T_turn @ off.grasp) for side, off in spec.hands.items()}
             cost = float(sum(scorer(side, T) for side, T in poses.items()))
             out.append(PreManipulation(spec.category, spec.name, spec.sides, poses, grasps, k,
                                        float(angles[k]), cost,

@@ -1,0 +1,502 @@
+"""The planner core (no Zenoh): pre-manipulation candidates, goals, collision-free time-optimal
+motion. `node.py` wires it to the bus; tests and the benchmark use it directly.
+
+    planner = Planner()
+    planner.update_obstacles(Frame.from_message(camera_frame), q_at_frame)
+    result = planner.plan(ObjectGoal(T_object, "cylinder", name="cup"), q_start)
+    result.trajectory_message()          # shared.messages.JointTrajectory, summary in .info
+
+A plan, step by step (docs/planner.md has the figures):
+
+1. **Goal.** An object goal becomes pre-manipulation poses (shared/pre_manipulation.py, Eq. 1)
+   for the task's hand(s); candidates in the data's order of preference, and for each the
+   symmetric variants the geometric reach score puts first. Each pose gets collision-free IK
+   (ik.py); the first variant with a solution that has `good_clearance` is taken, else the
+   variant with the most clearance. Palm or wrist pose goals skip the candidates; joint goals skip IK.
+2. **Path.** The straight joint-space motion to a goal solution when it is free; else OMPL's
+   RRTConnect to all goal solutions (motion.py), then shortcutting.
+3. **Trajectory.** Spline smoothing and toppra time parameterisation, then every sample and the
+   motion between samples checked against the limits and the collision world (timing.py).
+   Two-arm goals (the tray) plan in the 12-D space of both arms: one path, one timing, so both
+   hands arrive at the same instant.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.planner.camera import CameraObstacles, Frame, environment_for, obstacles_from_frame
+from services.planner.collision import CollisionChecker, Environment, limit_blas_threads
+from services.planner.config import PlannerConfig
+from services.planner.ik import GoalSolution, IKReport, solve_arm
+from services.planner.motion import path_length, rrt_connect, seed_ompl, shortcut
+from services.planner.robot_model import PlannerRobot
+from services.planner.timing import Trajectory, parameterize
+from shared import pre_manipulation as pm
+from shared.errors import OfaError
+from shared.geometry import pose_from_transform
+from shared.messages import JointTrajectory
+from shared.objects.catalog import load_catalog
+from shared.robot import description as d
+from shared.robot.kinematics import IKOptions, RobotKinematics
+
+OBJECT_POINT_SPACING = 0.005   # m between the target model's surface points
+
+
+class PlanningError(OfaError):
+    """A goal the planner cannot serve. Codes: unreachable (details: reason = no_ik |
+    in_collision | limits | out_of_reach, per candidate), start_invalid, no_path, no_camera,
+    bad_request."""
+
+    code = "planning_failed"
+
+
+# --- goals ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ObjectGoal:
+    """Reach the pre-manipulation pose of an object (Eq. 1)."""
+
+    T_object: np.ndarray
+    category: str
+    name: str | None = None            # catalog object: its symmetry and model (for the world)
+    hands: tuple[str, ...] | None = None
+    candidate: str | None = None       # restrict to one named candidate
+
+
+@dataclass(frozen=True)
+class PoseGoal:
+    """Reach explicit palm (or wrist) poses, one per moving arm."""
+
+    poses: dict                        # side → 4x4
+    frame: str = "palm"                # "palm" | "wrist"
+
+
+@dataclass(frozen=True)
+class JointGoal:
+    """Reach explicit joint positions of the moving arms."""
+
+    joints: dict                       # side → (6,)
+
+
+@dataclass
+class RankedCandidate:
+    """One pre-manipulation candidate as the planner judged it."""
+
+    pose: pm.PreManipulation
+    reachable: bool
+    reason: str = ""                   # why not, when not
+    code: str = ""                     # no_ik | in_collision | limits | out_of_reach
+    clearance: float = float("nan")    # m at the best goal solution
+    solutions: list[GoalSolution] = field(default_factory=list)
+    variants_tried: int = 0
+
+    def to_json(self) -> dict:
+        out = self.pose.to_json()
+        out.update(reachable=self.reachable, variants_tried=self.variants_tried)
+        if self.reachable:
+            out.update(clearance=round(self.clearance, 4),
+                       travel=round(self.solutions[0].travel, 4) if self.solutions else None)
+        else:
+            out.update(reason=self.reason, code=self.code)
+        return out
+
+
+@dataclass
+class PlanResult:
+    trajectory: Trajectory
+    sides: tuple[str, ...]
+    path: list[np.ndarray]
+    summary: dict
+    candidate: RankedCandidate | None = None
+    palm_path: dict = field(default_factory=dict)   # side → (N, 3) palm positions along the trajectory
+
+    @property
+    def joints(self) -> list[str]:
+        return [n for s in self.sides for n in d.arm_joint_names(s)]
+
+    def trajectory_message(self) -> JointTrajectory:
+        t = self.trajectory
+        return JointTrajectory(trajectory_id=self.summary["trajectory_id"], joints=self.joints, info=self.summary,
+                               time=t.time, position=t.position, velocity=t.velocity)
+
+
+def _pose_json(T) -> dict:
+    p, q = pose_from_transform(T)
+    return {"position": [round(float(v), 6) for v in p], "quaternion_xyzw": [round(float(v), 6) for v in q]}
+
+
+# --- the planner --------------------------------------------------------------------------------
+
+
+class Planner:
+    """Holds the robot model, the latest camera obstacles and the caches. Planning calls are
+    serialised by a lock (one pinocchio Data); updating the obstacles is safe from another
+    thread."""
+
+    def __init__(self, config: PlannerConfig | None = None, robot: PlannerRobot | None = None):
+        self.config = config or PlannerConfig()
+        limit_blas_threads(1)
+        self.robot = robot or PlannerRobot(self.config.cover_tolerance)
+        self.kin = RobotKinematics()
+        self.catalog = load_catalog()
+        self.obstacles: CameraObstacles | None = None
+        self._lock = threading.Lock()
+        self._obstacles_lock = threading.Lock()
+        self._rng = np.random.default_rng(self.config.seed)
+        self._object_points: dict[str, np.ndarray] = {}
+        self._checkers: dict[tuple, CollisionChecker] = {}
+        self._env_key = None
+        self._env: Environment | None = None
+        seed_ompl(self.config.seed)
+
+    # --- world --------------------------------------------------------------------------------
+
+    def update_obstacles(self, frame: Frame, q_robot) -> CameraObstacles:
+        """Take the obstacles of a new camera frame (q_robot: the joints when it was taken)."""
+        obstacles = obstacles_from_frame(frame, q_robot, self.robot, self.config)
+        with self._obstacles_lock:
+            self.obstacles = obstacles
+        return obstacles
+
+    def set_obstacles(self, obstacles: CameraObstacles | None) -> None:
+        with self._obstacles_lock:
+            self.obstacles = obstacles
+
+    def object_points(self, name: str, T_object) -> np.ndarray:
+        """World points on a catalog object's surface, `OBJECT_POINT_SPACING` apart."""
+        obj = self.catalog.get(name)
+        if obj.name not in self._object_points:
+            mesh = obj.mesh
+            tri = mesh.vertices[mesh.faces]
+            area = float(0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum())
+            count = int(np.clip(area / OBJECT_POINT_SPACING**2, 500, 20000))
+            self._object_points[obj.name] = obj.sample_points(count, seed=0)
+        local = self._object_points[obj.name]
+        T = np.asarray(T_object, dtype=np.float64)
+        return local @ T[:3, :3].T + T[:3, 3]
+
+    def environment(self, target_name: str | None = None, T_object=None) -> Environment:
+        """The collision environment for a target (cached per obstacles frame and target pose)."""
+        with self._obstacles_lock:
+            obstacles = self.obstacles
+        if self.config.require_camera and obstacles is None:
+            raise PlanningError("no camera frame has arrived yet: the planner does not know the obstacles",
+                                code="no_camera")
+        pose_key = None if T_object is None else tuple(np.round(np.asarray(T_object), 5).ravel())
+        key = (id(obstacles), target_name, pose_key)
+        if key != self._env_key:
+            points = None if target_name is None or T_object is None else self.object_points(target_name, T_object)
+            self._env = environment_for(obstacles, self.config, target_name, points)
+            self._env_key = key
+            self._checkers.clear()
+        return self._env
+
+    def checker(self, env: Environment, sides, q_full, other_arm: bool = True) -> CollisionChecker:
+        """A collision checker (cached per environment, moving arms and the rest of the robot)."""
+        sides = tuple(s for s in d.SIDES if s in set(sides))
+        rest = np.asarray(q_full, dtype=np.float64).copy()
+        for s in sides:
+            rest[d.arm_slice(s)] = 0.0
+        key = (id(env), sides, other_arm, tuple(np.round(rest, 4)))
+        if key not in self._checkers:
+            if len(self._checkers) > 32:
+                self._checkers.clear()
+            self._checkers[key] = CollisionChecker(self.robot, env, sides, q_full, self.config, other_arm)
+        return self._checkers[key]
+
+    # --- candidates -------------------------------------------------------------------------------
+
+    def _object_hands(self, goal: ObjectGoal) -> tuple[str, ...]:
+        if goal.hands:
+            return tuple(goal.hands)
+        return pm.candidate_specs(goal.category, None)[0].sides
+
+    def rank_candidates(self, goal: ObjectGoal, q_start, env: Environment | None = None,
+                        first_only: bool = False) -> list[RankedCandidate]:
+        """Every candidate of the object's category for its hands, judged by collision-free IK:
+        reachable ones first, in the data's order of preference (first_only: stop at the
+        first reachable one)."""
+        q_start = self._checked_start(q_start)
+        env = self.environment(goal.name, goal.T_object) if env is None else env
+        symmetry = self.catalog.get(goal.name).symmetry if goal.name else None
+        hands = self._object_hands(goal)
+        specs = pm.candidate_specs(goal.category, hands)
+        if goal.candidate is not None:
+            specs = [s for s in specs if s.name == goal.candidate]
+            if not specs:
+                raise PlanningError(f"category {goal.category!r} has no candidate {goal.candidate!r} for "
+                                    f"{'+'.join(hands)}", code="bad_request")
+        ranked = []
+        for spec in specs:
+            ranked.append(self._judge(spec, goal.T_object, symmetry, q_start, env))
+            if first_only and ranked[-1].reachable:
+                break
+        return sorted(ranked, key=lambda c: not c.reachable)
+
+    def _judge(self, spec: pm.CandidateSpec, T_object, symmetry, q_start, env) -> RankedCandidate:
+        variants = pm.pre_manipulation_variants(T_object, spec, symmetry)
+        within = [v for v in variants if v.reachable][:self.config.variants_per_candidate]
+        if not within:
+            return RankedCandidate(variants[0], False, "out of the arm's reach: the wrist centre would be outside "
+                                   "the RM65-B's shell around the shoulder for every variant", "out_of_reach")
+        best, failures, tried = None, [], 0
+        for variant in within:
+            tried += 1
+            solutions, report = self._solve_poses(variant.poses, q_start, env, "palm", wanted=1)
+            if not solutions:
+                failures.append(report)
+                continue
+            judged = RankedCandidate(variant, True, clearance=solutions[0].clearance, solutions=solutions)
+            if best is None or judged.clearance > best.clearance:
+                best = judged
+            if judged.clearance >= self.config.good_clearance:
+                break
+        if best is not None:
+            best.variants_tried = tried
+            return best
+        code = _dominant(failures)
+        return RankedCandidate(within[0], False, f"none of {len(within)} variants is reachable: "
+                               + failures[0].reason(), code, variants_tried=len(within))
+
+    def _solve_poses(self, poses: dict, q_start, env, frame: str, wanted: int | None = None
+                     ) -> tuple[list[GoalSolution], IKReport]:
+        """Collision-free goal configurations (moving arms, d.SIDES order) for palm/wrist poses:
+        `wanted` per arm (default ik_solutions); two arms are then checked together, and when
+        no pair of single-arm solutions fits, more are sought."""
+        sides = tuple(s for s in d.SIDES if s in poses)
+        wanted = self.config.ik_solutions if wanted is None else wanted
+        report = IKReport()
+        ik_frame = {"palm": d.palm_frame, "wrist": d.wrist_frame}[frame]
+        per_side = {}
+        for side in sides:
+            checker = self.checker(env, (side,), q_start, other_arm=len(sides) == 1)
+            per_side[side] = solve_arm(self.kin, checker, side, poses[side], q_start, self.config, self._rng,
+                                       ik_frame(side), wanted=wanted, report=report)
+            if not per_side[side]:
+                return [], report
+        if len(sides) == 1:
+            return per_side[sides[0]], report
+        both = self.checker(env, sides, q_start)
+        combined = []
+        for a in per_side[sides[0]]:
+            for b in per_side[sides[1]]:
+                q = np.concatenate([a.q, b.q])
+                result = both.check(q[None])
+                if result.valid[0]:
+                    combined.append(GoalSolution(q, float(min(result.margin[0], a.clearance, b.clearance)),
+                                                 a.travel + b.travel))
+                else:
+                    report.in_collision += 1
+                    report.messages.setdefault("in_collision", both.explain(q))
+        if not combined and wanted < self.config.ik_solutions:
+            more, report_more = self._solve_poses(poses, q_start, env, frame, self.config.ik_solutions)
+            return more, report_more
+        return sorted(combined, key=lambda s: s.travel), report
+
+    # --- planning ---------------------------------------------------------------------------------
+
+    def _checked_start(self, q_start) -> np.ndarray:
+        q = np.asarray(q_start, dtype=np.float64)
+        if q.shape != (d.CANONICAL_DOF,) or not np.all(np.isfinite(q)):
+            raise PlanningError(f"the start must be {d.CANONICAL_DOF} finite joint values (canonical order)",
+                                code="bad_request")
+        return q
+
+    def plan(self, goal, q_start) -> PlanResult:
+        """A checked, time-parameterised trajectory from q_start (canonical 24-vector) to the
+        goal. Raises PlanningError with the reason when there is none."""
+        with self._lock:
+            return self._plan(goal, q_start)
+
+    def _plan(self, goal, q_start) -> PlanResult:
+        started = time.perf_counter()
+        timings: dict[str, float] = {}
+        q_start = self._checked_start(q_start)
+        candidate, target_name, T_object = None, None, None
+        goal_poses, goal_frame = None, "palm"
+        if isinstance(goal, ObjectGoal):
+            target_name, T_object = goal.name, goal.T_object
+        env = self.environment(target_name, T_object)
+        t0 = time.perf_counter()
+        if isinstance(goal, ObjectGoal):
+            ranked = self.rank_candidates(goal, q_start, env, first_only=True)
+            reachable = [c for c in ranked if c.reachable]
+            if not reachable:
+                raise _unreachable(ranked)
+            candidate = reachable[0]
+            sides, solutions = candidate.pose.sides, list(candidate.solutions)
+            goal_poses = candidate.pose.poses
+        elif isinstance(goal, PoseGoal):
+            sides = tuple(s for s in d.SIDES if s in goal.poses)
+            solutions, report = self._solve_poses(goal.poses, q_start, env, goal.frame, wanted=1)
+            goal_poses, goal_frame = goal.poses, goal.frame
+            if not solutions:
+                raise PlanningError(f"the {goal.frame} pose is unreachable: {report.reason()}", code="unreachable",
+                                    reason=report.code, ik=report.to_json())
+        elif isinstance(goal, JointGoal):
+            sides = tuple(s for s in d.SIDES if s in goal.joints)
+            q = np.concatenate([np.asarray(goal.joints[s], dtype=np.float64) for s in sides])
+            checker = self.checker(env, sides, q_start)
+            problem = checker.explain(q)
+            if problem:
+                raise PlanningError(f"the joint goal is invalid: {problem}", code="unreachable",
+                                    reason="limits" if problem.startswith("joint limits") else "in_collision")
+            solutions = [GoalSolution(q, float(min(checker.check(q[None]).margin[0], 1.0)), 0.0)]
+        else:
+            raise PlanningError(f"unknown goal type {type(goal).__name__}", code="bad_request")
+        timings["goal_ms"] = (time.perf_counter() - t0) * 1e3
+        checker = self.checker(env, sides, q_start)
+        start = q_start[checker.arm_index]
+        problem = checker.explain(start)
+        if problem:
+            raise PlanningError(f"the start configuration is invalid: {problem}", code="start_invalid")
+        # Path: a straight motion when one is free, else RRTConnect to the goal solutions.
+        t0 = time.perf_counter()
+        path, planner_info = None, {"planner": "direct"}
+        for solution in solutions:
+            if checker.motion_valid(start, solution.q):
+                path = [start, solution.q]
+                break
+        if path is None and len(solutions) < self.config.ik_solutions and goal_poses is not None:
+            # More goal solutions: one of them may be in plain sight.
+            more, _ = self._solve_poses(goal_poses, q_start, env, goal_frame)
+            known = [s.q for s in solutions]
+            for solution in more:
+                if all(np.max(np.abs(solution.q - k)) > 0.2 for k in known):
+                    solutions.append(solution)
+                    if checker.motion_valid(start, solution.q):
+                        path = [start, solution.q]
+                        break
+        if path is None and goal_poses is not None and goal_frame == "palm":
+            path = self._approach_path(checker, start, solutions, goal_poses, q_start)
+            if path is not None:
+                planner_info = {"planner": "approach"}
+        if path is None:
+            goals = [s.q for s in solutions]
+            for attempt in range(self.config.rrt_attempts):
+                path, planner_info = rrt_connect(checker, start, goals, self.config.rrt_time_limit_s,
+                                                 self.config.rrt_range)
+                planner_info["attempts"] = attempt + 1
+                if path is not None:
+                    break
+            if path is None:
+                raise PlanningError(f"no collision-free path found in {self.config.rrt_attempts} RRTConnect "
+                                    f"attempts of {self.config.rrt_time_limit_s} s", code="no_path",
+                                    planner=planner_info)
+        timings["path_ms"] = (time.perf_counter() - t0) * 1e3
+        raw_length = path_length(path)
+        t0 = time.perf_counter()
+        if planner_info["planner"] == "RRTConnect":
+            path = shortcut(path, checker, self.config.shortcut_rounds, self._rng)
+        timings["shortcut_ms"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        vlim = d.VELOCITY_LIMIT[checker.arm_index] * self.config.velocity_scale
+        alim = d.ACCELERATION_LIMIT[checker.arm_index] * self.config.acceleration_scale
+        trajectory = parameterize(path, checker, vlim, alim, self.config.sample_dt, self.config.toppra_gridpoints)
+        timings["timing_ms"] = (time.perf_counter() - t0) * 1e3
+        timings["total_ms"] = (time.perf_counter() - started) * 1e3
+        goal_q = path[-1]
+        palm_path = self._palm_path(sides, trajectory.position, q_start)
+        summary = {
+            "trajectory_id": uuid.uuid4().hex[:12],
+            "sides": list(sides),
+            "goal": type(goal).__name__,
+            "planner": planner_info.get("planner"),
+            "waypoints": len(path),
+            "path_length_rad": round(path_length(path), 4),
+            "raw_path_length_rad": round(raw_length, 4),
+            "palm_path_length_m": {s: round(float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1))), 4)
+                                   for s, p in palm_path.items()},
+            "duration_s": round(trajectory.duration, 4),
+            "samples": len(trajectory.time),
+            "timing": trajectory.method,
+            "planning_ms": {k: round(v, 2) for k, v in timings.items()},
+            "checks": {"collision_free": True, "resolution_m": self.config.resolution,
+                       "goal_clearance_m": round(float(min(checker.check(goal_q[None]).margin[0], 1.0)), 4),
+                       "within_limits": True, "max_velocity_ratio": round(trajectory.max_velocity_ratio, 4),
+                       "max_acceleration_ratio": round(trajectory.max_acceleration_ratio, 4)},
+            "world": {"voxels": int(len(env.voxels)), "target": env.object_name, **{
+                k: env.info[k] for k in ("frame_seq", "frame_stamp") if k in env.info}},
+            "goal_joints": [round(float(v), 6) for v in goal_q],
+        }
+        if candidate is not None:
+            summary["pre_manipulation"] = candidate.to_json()
+        palm_goal = self.kin.frame_poses(self._full(q_start, sides, goal_q), [d.palm_frame(s) for s in sides])
+        summary["palm_goal"] = {s: _pose_json(palm_goal[d.palm_frame(s)]) for s in sides}
+        return PlanResult(trajectory, sides, path, summary, candidate, palm_path)
+
+    def _shifted_ik(self, checker, q_seed_full, poses: dict, shift: dict):
+        """IK of palm poses shifted by `shift` (world vectors), seeded from q_seed_full; the
+        moving arms' joints, or None."""
+        out = []
+        for side in checker.sides:
+            target = poses[side].copy()
+            target[:3, 3] += shift[side]
+            result = self.kin.solve_ik(side, target, q_seed_full, d.palm_frame(side),
+                                       IKOptions(limit_margin=self.config.ik_limit_margin))
+            if not result.success:
+                return None
+            out.append(result.q[d.arm_slice(side)])
+        q = np.concatenate(out)
+        return q if checker.states_valid(q[None]) else None
+
+    def _approach_path(self, checker, start, solutions, goal_poses, q_start):
+        """Paths through waypoints, the way a hand comes to a grasp, before any sampling: via
+        an approach waypoint (the palm `approach_back` behind and `approach_up` above the goal
+        pose), via a lift waypoint (the start palm `approach_up` higher), or both. Tried for
+        the two best goal solutions; every edge checked."""
+        up = np.array([0.0, 0.0, self.config.approach_up])
+        sides = checker.sides
+        start_full = q_start
+        start_poses = self.kin.frame_poses(start_full, [d.palm_frame(s) for s in sides])
+        start_poses = {s: start_poses[d.palm_frame(s)] for s in sides}
+        lift = self._shifted_ik(checker, start_full, start_poses, {s: up for s in sides})
+        for solution in solutions[:2]:
+            q_goal_full = self._full(q_start, sides, solution.q)
+            shift = {s: -self.config.approach_back * goal_poses[s][:3, 2] + up for s in sides}
+            pre = self._shifted_ik(checker, q_goal_full, goal_poses, shift)
+            for via in ([pre], [lift], [lift, pre]):
+                if any(v is None for v in via):
+                    continue
+                path = [start, *via, solution.q]
+                if all(checker.motion_valid(a, b) for a, b in zip(path, path[1:])):
+                    return path
+        return None
+
+    def _full(self, q_start, sides, q_arms) -> np.ndarray:
+        q = np.array(q_start, dtype=np.float64)
+        for i, s in enumerate(sides):
+            q[d.arm_slice(s)] = q_arms[6 * i:6 * i + 6]
+        return q
+
+    def _palm_path(self, sides, positions, q_start, every: int = 5) -> dict:
+        out = {s: [] for s in sides}
+        for row in list(positions[::every]) + [positions[-1]]:
+            poses = self.kin.frame_poses(self._full(q_start, sides, row), [d.palm_frame(s) for s in sides])
+            for s in sides:
+                out[s].append(poses[d.palm_frame(s)][:3, 3])
+        return {s: np.array(v) for s, v in out.items()}
+
+
+def _dominant(reports: list[IKReport]) -> str:
+    codes = [r.code for r in reports]
+    for code in ("in_collision", "limits", "no_ik"):
+        if code in codes:
+            return code
+    return "no_ik"
+
+
+def _unreachable(ranked: list[RankedCandidate]) -> PlanningError:
+    codes = [c.code for c in ranked]
+    reason = next((c for c in ("in_collision", "limits", "no_ik", "out_of_reach") if c in codes), "no_ik")
+    lines = "; ".join(f"{c.pose.name} ({'+'.join(c.pose.sides)}): {c.reason}" for c in ranked)
+    return PlanningError(f"no pre-manipulation candidate is reachable: {lines}", code="unreachable", reason=reason,
+                         candidates=[c.to_json() for c in ranked])
