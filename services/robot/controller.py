@@ -74,6 +74,7 @@ class RobotController:
             self.execution.done, self.execution.error = True, reason or "stopped"
         self.execution, self.servo = None, None
         self.hold_q = np.array(q_measured, dtype=np.float64)
+        self.last_target = self.hold_q.copy()  # rate limits start from where the robot is
         self.mode = mode
         if reason:
             self.last_error = reason
@@ -154,12 +155,42 @@ class RobotController:
         self.hold_q = target.copy()
         return target
 
+    def run_servo(self, msg: ServoTarget, last: np.ndarray, step, lock=None) -> bool:
+        """Lockstep execution of a whole servo sequence: for each of its steps, IK to the step's
+        target, then ``msg.dt / control_dt`` control ticks rate-limited toward it, each sent with
+        ``step(q_target)`` (which advances the world one control period). Returns False when the
+        sequence was stopped (hold / estop / superseded) before its end."""
+        lock = lock or _NoLock()
+        controls_per_step = max(1, round(msg.dt / self.control_dt))
+        for k in range(len(msg.poses)):
+            with lock:
+                if self.servo is None or self.servo.msg is not msg:
+                    return False
+                goal = self.servo_step_target(k, last)
+            for _ in range(controls_per_step):
+                last = clamp_step(goal, last, self.control_dt)
+                self.last_target = last
+                step(last)
+        with lock:
+            if self.servo is None or self.servo.msg is not msg:
+                return False
+            self.finish_servo()
+        return True
+
     def finish_servo(self) -> None:
         """Lockstep: the whole sequence ran; hold its last targets and report it done."""
         if self.servo is not None:
             self.servo_done = self.servo.msg.seq
             self.servo = None
             self.mode = "idle"
+
+
+class _NoLock:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 def sample_trajectory(traj: JointTrajectory, t: float) -> np.ndarray:

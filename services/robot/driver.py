@@ -63,8 +63,8 @@ class SimDriver:
                 time.sleep(0.2)
 
     def _on_state(self, state: JointState, _key: str) -> None:
-        if self._latest is None or state.tick >= self._latest.tick or state.tick < self._latest.tick - 1000:
-            self._latest = state  # ticks restart at 0 after a sim reset
+        # Newest by arrival: ticks restart at 0 after a sim reset, so they cannot order states.
+        self._latest = state
         self._fresh.set()
 
     def wait_ready(self, timeout_s: float = 30.0) -> JointState:

@@ -20,7 +20,7 @@ import numpy as np
 
 from services.robot.controller import RobotController
 from services.robot.driver import DriverError, SimDriver
-from services.robot.safety import SafetyError, clamp_step
+from services.robot.safety import SafetyError
 from shared import viz
 from shared.bus import Request
 from shared.config import load_config
@@ -193,26 +193,20 @@ class RobotNode(Service):
                 self._run_lockstep_servo(msg)
 
     def _run_lockstep_servo(self, msg: ServoTarget) -> None:
-        controls_per_step = max(1, round(msg.dt / self.control_dt))
-        last = self.controller.last_target if self.controller.last_target is not None else self.driver.latest().position
-        for k in range(len(msg.poses)):
-            with self.state_lock:
-                if self.controller.servo is None or self.controller.servo.msg is not msg:
-                    return  # stopped (hold / estop) or superseded
-                goal = self.controller.servo_step_target(k, last)
-            for _ in range(controls_per_step):
-                last = clamp_step(goal, last, self.control_dt)
-                self.controller.last_target = last
-                self.step_control(last)
-        with self.state_lock:
-            if self.controller.servo is not None and self.controller.servo.msg is msg:
-                self.controller.finish_servo()
+        last = self.controller.last_target
+        if last is None:
+            last = np.array(self.driver.latest().position)
+        self.controller.run_servo(msg, last, self.step_control, self.state_lock)
         self.publish_state(self.driver.latest())
 
     def on_hold(self, _req: Request) -> dict:
+        """Hold where the robot is now (also how a client re-syncs the robot after a sim reset)."""
         with self.state_lock:
-            self.controller.hold(self.driver.latest().position, "hold requested")
-            return {"ok": True, "mode": self.controller.mode}
+            state = self.driver.latest()
+            self.controller.hold(state.position, "hold requested")
+            mode = self.controller.mode
+        self.publish_state(state)
+        return {"ok": True, "mode": mode}
 
     def on_estop(self, req: Request) -> dict:
         with self.state_lock:

@@ -1,0 +1,204 @@
+"""``ofa collect``: demonstrations recorded through the runtime into a LeRobot v3.0 dataset.
+
+    ofa collect grasp_cup --episodes 30 --out data/grasp_cup [--seed 0] [--split in]
+
+brings up the sim (lockstep, head-left camera) and the robot service on a private router,
+then for every attempt: resets the scene (seeded), lets the scripted expert (``ofa.expert``)
+stream servo targets to the robot service exactly as a policy would, and records what the
+runtime publishes — camera frames, robot states, and the servo commands — with a
+:class:`Recorder` that only listens on the bus. Successful episodes are saved; failed attempts
+are reported and discarded (``--keep-failures`` keeps them, flagged ``success: false``). The
+dataset is written episode by episode, so an interrupted collection keeps every finished
+episode and the next run resumes after it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from deploy.graph import ServiceSpec
+from deploy.launcher import Launcher, LaunchOptions, free_port
+from ofa.expert import FPS, Expert
+from shared.bus import Bus
+from shared.errors import OfaError
+from shared.geometry import pose_from_transform, transform_from_pose
+from shared.messages import CameraFrame, RobotState, ServoTarget
+from shared.objects.scenes import task_spec
+from shared.robot import description as d
+from shared.robot.kinematics import RobotKinematics
+from shared.success import SuccessDetector
+
+COLLECT_GRAPH = (
+    ServiceSpec("router", "router"),
+    ServiceSpec("sim", "service", "services.sim.node", depends_on=("router",),
+                env={"OFA_SIM_MODE": "lockstep", "OFA_SIM_CAMERAS": '["left"]'}),
+    ServiceSpec("robot", "service", "services.robot.node", depends_on=("sim",)),
+)
+WAIT_S = 30.0
+
+
+class CollectError(RuntimeError):
+    pass
+
+
+@dataclass
+class Recorder:
+    """Pairs each servo command with the camera frame and robot state it was decided on.
+
+    Subscribes to the head-left camera, the robot state and ``robot/servo``; the frames it
+    assembles hold the observation at the command's stamp and the command as the action.
+    """
+
+    bus: Bus
+    frames: dict = field(default_factory=dict)        # stamp (rounded) -> CameraFrame
+    states: dict = field(default_factory=dict)        # stamp (rounded) -> RobotState
+    latest_state: RobotState | None = None
+    commands: list = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    changed: threading.Condition = None
+
+    def __post_init__(self):
+        self.changed = threading.Condition(self.lock)
+        k = self.bus.keys
+        self.bus.subscribe(k.camera("left"), self._on_frame, decode=CameraFrame, keep_last=4)
+        self.bus.subscribe(k.robot_state, self._on_state, decode=RobotState, keep_last=64)
+        self.bus.subscribe(k.robot_servo, self._on_command, decode=ServoTarget, keep_last=8)
+
+    @staticmethod
+    def key(stamp: float) -> int:
+        return int(round(stamp * 1e6))
+
+    def _on_frame(self, frame: CameraFrame, _k):
+        with self.changed:
+            self.frames[self.key(frame.stamp)] = frame
+            self.changed.notify_all()
+
+    def _on_state(self, state: RobotState, _k):
+        with self.changed:
+            self.states[self.key(state.stamp)] = state
+            self.latest_state = state
+            self.changed.notify_all()
+
+    def _on_command(self, cmd: ServoTarget, _k):
+        with self.changed:
+            self.commands.append(cmd)
+            self.changed.notify_all()
+
+    def clear(self):
+        with self.changed:
+            self.frames.clear()
+            self.states.clear()
+            self.commands.clear()
+
+    def wait(self, predicate, what: str, timeout: float = WAIT_S):
+        with self.changed:
+            if not self.changed.wait_for(predicate, timeout):
+                raise CollectError(f"timed out waiting for {what}")
+
+    def observation_at(self, stamp: float) -> tuple[CameraFrame, RobotState]:
+        key = self.key(stamp)
+        self.wait(lambda: key in self.frames and key in self.states, f"the camera frame and state at t={stamp:.3f}")
+        with self.lock:
+            return self.frames[key], self.states[key]
+
+
+def _rows(poses: dict) -> np.ndarray:
+    return np.array([np.concatenate(pose_from_transform(poses[s])) for s in d.SIDES])
+
+
+def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, split: str, kin: RobotKinematics,
+                   seq_base: int, keep_failures: bool) -> dict:
+    """One attempt: reset, plan, stream, record; saves the episode when it succeeded."""
+    spec = task_spec(task)
+    recorder.clear()
+    bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": seed}, timeout=WAIT_S)
+    bus.query(bus.keys.robot_hold, {}, timeout=WAIT_S)
+    truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
+    detector = SuccessDetector.for_task(task, truth["position"])
+    T_object = transform_from_pose(truth["position"], truth["quaternion_xyzw"])
+    recorder.wait(lambda: recorder.latest_state is not None and recorder.latest_state.stamp == 0.0,
+                  "the robot state after the reset")
+    expert = Expert(task, np.random.default_rng([seed, 0xE4]))
+    steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin)
+    start_palms = {s: transform_from_pose(recorder.latest_state.palm_poses[i, :3], recorder.latest_state.palm_poses[i, 3:])
+                   for i, s in enumerate(d.SIDES)}
+    pre_manipulation = _rows({s: pm.poses.get(s, start_palms[s]) for s in d.SIDES})
+    t, status = 0.0, None
+    for k, step in enumerate(steps):
+        frame, state = recorder.observation_at(t)
+        seq = seq_base + k
+        action = np.concatenate([step.poses, step.hands], axis=1).astype(np.float32)
+        writer.add_frame({
+            "observation.images.head_left": np.asarray(frame.rgb),
+            "observation.state": np.asarray(state.position, dtype=np.float32),
+            "observation.palm_pose": np.asarray(state.palm_poses, dtype=np.float32),
+            "observation.camera_intrinsics": np.asarray(frame.K, dtype=np.float32),
+            "observation.camera_pose": np.asarray(frame.T_world_camera, dtype=np.float32),
+            "action": action,
+            "pre_manipulation_pose": pre_manipulation.astype(np.float32),
+            "phase": np.int64(step.phase),
+            "object_pose": np.array(truth["position"] + truth["quaternion_xyzw"], dtype=np.float32),
+        })
+        bus.put(bus.keys.robot_servo, ServoTarget(seq, t, 1.0 / FPS, "palm", list(pm.sides), step.poses[None], step.hands[None]))
+        recorder.wait(lambda: recorder.latest_state is not None and recorder.latest_state.servo_done >= seq,
+                      f"the robot to finish servo step {seq}")
+        t = recorder.latest_state.stamp
+        truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
+        status = detector.update(t, truth["position"], truth["quaternion_xyzw"])
+    meta = {"seed": seed, "split": split, "success": bool(status.success), "object": spec.object,
+            "sides": list(pm.sides), "pre_manipulation": pm.name, "final": status.to_json()}
+    if status.success or keep_failures:
+        writer.save_episode(spec.instruction, meta)
+    else:
+        writer.discard_episode()
+    return meta
+
+
+def collect(task: str, episodes: int, out: Path, seed: int = 0, split: str = "in", keep_failures: bool = False,
+            max_attempts: int | None = None, runs_root: Path = Path("runs"), progress: bool = True) -> dict:
+    from services.policy.dataset import DatasetWriter
+
+    task_spec(task)  # unknown task -> a clear error before anything starts
+    writer = DatasetWriter(Path(out), fps=FPS, resume=True)
+    done = sum(1 for e in writer.episodes if e.get("success")) if hasattr(writer, "episodes") else writer.num_episodes
+    seeds_used = [e.get("seed", -1) for e in getattr(writer, "episodes", [])]
+    next_seed = max([seed - 1, *seeds_used]) + 1
+    max_attempts = max_attempts or 2 * episodes + 5
+    run_id = f"collect-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
+    launcher = Launcher(LaunchOptions(run_id=run_id, runs_root=runs_root, zenoh_port=free_port(), rerun=False), COLLECT_GRAPH)
+    results, attempts, t0 = [], 0, time.monotonic()
+    kin = RobotKinematics()
+    try:
+        launcher.up()
+        recorder = Recorder(launcher.bus)
+        bar = tqdm(total=episodes, initial=min(done, episodes), desc=f"collect {task}", unit="ep", disable=not progress)
+        while done < episodes and attempts < max_attempts:
+            attempts += 1
+            try:
+                meta = record_episode(launcher.bus, recorder, writer, task, next_seed, split, kin,
+                                      seq_base=attempts * 100_000, keep_failures=keep_failures)
+            except (OfaError, CollectError, ValueError) as exc:
+                writer.discard_episode()
+                meta = {"seed": next_seed, "success": False, "error": str(exc)}
+            results.append(meta)
+            done += bool(meta.get("success"))
+            bar.update(bool(meta.get("success")))
+            tqdm.write(f"  seed {next_seed}: {'success' if meta.get('success') else 'FAILED'} "
+                       f"{meta.get('error') or meta.get('final', '')}")
+            next_seed += 1
+        bar.close()
+    finally:
+        writer.close()
+        launcher.down()
+    elapsed = time.monotonic() - t0
+    successes = sum(bool(r.get("success")) for r in results)
+    return {"task": task, "episodes": done, "attempts": len(results), "successes": successes,
+            "success_rate": successes / max(1, len(results)), "seconds": elapsed,
+            "episodes_per_minute": successes / elapsed * 60 if elapsed else 0.0, "attempt_log": results}

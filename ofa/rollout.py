@@ -1,0 +1,71 @@
+"""Run servo sequences against a SimWorld in this process, with the robot service's own code.
+
+The robot service executes a lockstep servo sequence with ``RobotController.run_servo``; here
+the same controller drives a local ``SimWorld`` instead of the sim service. Nothing is
+simplified: same IK, same rate limits, same control period — only the bus is gone. Used to
+tune and test the demonstrator quickly; ``ofa collect`` drives the real runtime.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ofa.expert import FPS, Expert, ExpertStep
+from services.robot.controller import RobotController
+from services.sim.world import SimWorld
+from shared.geometry import transform_from_pose
+from shared.messages import ServoTarget
+from shared.objects.scenes import make_scene, task_spec
+from shared.robot import description as d
+from shared.robot.kinematics import RobotKinematics
+from shared.success import SuccessDetector
+
+CONTROL_HZ = 120
+
+
+@dataclass
+class LocalRobot:
+    world: SimWorld
+    kinematics: RobotKinematics = field(default_factory=RobotKinematics)
+
+    def __post_init__(self):
+        self.ticks = round(self.world.physics_hz / CONTROL_HZ)
+        self.controller = RobotController(self.kinematics, self.ticks / self.world.physics_hz)
+        self.controller.hold_q = self.world.joint_state()[0]
+        self.seq = 0
+
+    def step(self, q_target: np.ndarray) -> None:
+        self.world.set_targets(q_target)
+        self.world.step(self.ticks)
+
+    def servo(self, step: ExpertStep, sides) -> None:
+        self.seq += 1
+        msg = ServoTarget(self.seq, self.world.time, 1.0 / FPS, "palm", list(sides), step.poses[None], step.hands[None])
+        self.controller.start_servo(msg, self.world.time)
+        last = self.controller.last_target if self.controller.last_target is not None else self.world.joint_state()[0]
+        self.controller.run_servo(msg, last, self.step)
+
+
+def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in", placement=None,
+                       on_step=None) -> dict:
+    """Reset, plan and execute one demonstration; returns success and what happened."""
+    world.reset(make_scene(task, split, seed, placement))
+    robot = LocalRobot(world)
+    rng = np.random.default_rng([seed, 0xE4])
+    expert = Expert(task, rng)
+    gt = world.object_poses()[expert.object.name]
+    T_object = transform_from_pose(gt["position"], gt["quaternion_xyzw"])
+    steps, pm = expert.plan(T_object, world.joint_state()[0], robot.kinematics)
+    detector = SuccessDetector.for_task(task, gt["position"])
+    status = None
+    for k, step in enumerate(steps):
+        if on_step:
+            on_step(k, step, robot)
+        robot.servo(step, pm.sides)
+        obj = world.object_poses()[expert.object.name]
+        status = detector.update(world.time, obj["position"], obj["quaternion_xyzw"])
+    return {"task": task, "seed": seed, "success": status.success, "status": status.to_json(),
+            "steps": len(steps), "pre_manipulation": pm.name, "ik_error": robot.controller.last_error,
+            "sides": list(pm.sides), "hands": task_spec(task).hands}

@@ -1,0 +1,66 @@
+"""Task success, in one place: used by the demonstrator, evaluation and the supervisor's verify.
+
+A task succeeds when its object has been lifted at least ``lift_height`` above where it rested
+and stayed there for ``hold_time`` seconds without a break (and, for the tray, within
+``max_tilt_deg`` of level the whole time). The criteria are data (``shared/objects/tasks.json``);
+the object poses come from the sim's ground truth in evaluation and from perception on the
+real robot — the detector does not care which.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.geometry import quat_to_matrix
+from shared.objects.scenes import SuccessCriteria, task_spec
+
+
+@dataclass
+class SuccessStatus:
+    success: bool
+    lifted: bool            # above the lift height now
+    height: float           # m above the resting height
+    held_for: float         # s continuously lifted (and level)
+    tilt_deg: float
+
+    def to_json(self) -> dict:
+        return {"success": self.success, "lifted": self.lifted, "height": round(self.height, 4),
+                "held_for": round(self.held_for, 3), "tilt_deg": round(self.tilt_deg, 2)}
+
+
+def tilt_deg(quat_xyzw) -> float:
+    """Angle between the object's z axis and the world's vertical."""
+    z = quat_to_matrix(quat_xyzw)[:, 2]
+    return float(np.degrees(np.arccos(np.clip(z[2], -1.0, 1.0))))
+
+
+class SuccessDetector:
+    """Feed it ``(t, position, quaternion)`` samples in time order; it says when the task succeeded."""
+
+    def __init__(self, criteria: SuccessCriteria, rest_height: float):
+        self.criteria = criteria
+        self.rest_height = float(rest_height)
+        self.lifted_since: float | None = None
+        self.succeeded = False
+        self.last = SuccessStatus(False, False, 0.0, 0.0, 0.0)
+
+    @classmethod
+    def for_task(cls, task: str, rest_position) -> "SuccessDetector":
+        return cls(task_spec(task).success, rest_position[2])
+
+    def update(self, t: float, position, quat_xyzw) -> SuccessStatus:
+        height = float(position[2]) - self.rest_height
+        tilt = tilt_deg(quat_xyzw)
+        level = self.criteria.max_tilt_deg is None or tilt <= self.criteria.max_tilt_deg
+        lifted = height >= self.criteria.lift_height and level
+        if not lifted:
+            self.lifted_since = None
+        elif self.lifted_since is None:
+            self.lifted_since = t
+        held = 0.0 if self.lifted_since is None else t - self.lifted_since
+        if held >= self.criteria.hold_time - 1e-9:
+            self.succeeded = True
+        self.last = SuccessStatus(self.succeeded, lifted, height, held, tilt)
+        return self.last
