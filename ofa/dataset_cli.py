@@ -18,9 +18,16 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import rerun as rr
+from rerun.urdf import UrdfTree
+from tqdm import tqdm
 
-from services.policy.dataset import IMAGE_KEY, Dataset, DatasetError
+from services.policy.dataset import ACTION_NAMES, IMAGE_KEY, Dataset, DatasetError
+from shared import viz
+from shared.observation import ObservationConfig, observation_images
 from shared.robot import description as d
+from shared.robot.kinematics import RobotKinematics
+from shared.robot.urdf import URDF_PATH
 
 EXIT_OK, EXIT_FAILED = 0, 1
 VIEW_DIR = Path("runs") / "dataset-view"
@@ -101,8 +108,6 @@ def _environment(**values):
 def _join_viewer(save: Path | None, default_file: Path) -> tuple[str, str]:
     """Start Rerun through shared.viz; returns (sink, where). An explicit `save` wins; else the
     run's viewer ($OFA_RERUN_URL, or the default port), else $OFA_RERUN_SAVE or default_file."""
-    from shared import viz
-
     if save is not None:
         target = {"OFA_RERUN_URL": None, "OFA_RERUN_SAVE": str(save)}
     else:
@@ -137,8 +142,6 @@ def view(root, episode: int, *, save: str | Path | None = None) -> int:
     try:
         _replay(dataset, episode)
     finally:
-        from shared import viz
-
         viz.shutdown()
     if sink == "file":
         print(f"wrote {where}; open it with: ofa viewer --file {where}")
@@ -146,12 +149,6 @@ def view(root, episode: int, *, save: str | Path | None = None) -> int:
 
 
 def _replay(dataset: Dataset, index: int) -> None:
-    import rerun as rr
-    from tqdm import tqdm
-
-    from shared.observation import ObservationConfig, observation_images
-    from shared.robot.kinematics import RobotKinematics
-
     meta = dataset.episodes[index]
     episode = dataset.episode(index)
     cfg = ObservationConfig(sides=tuple(meta.get("sides") or d.SIDES))
@@ -183,8 +180,6 @@ def _replay(dataset: Dataset, index: int) -> None:
 
 def _log_static(episode: dict, meta: dict) -> None:
     """What does not change during the episode: the palm paths and the pre-manipulation poses."""
-    import rerun as rr
-
     for k, side in enumerate(d.SIDES):
         used = side in (meta.get("sides") or d.SIDES)
         rr.log(f"world/palm/{side}/measured", rr.LineStrips3D([episode["observation.palm_pose"][:, k, :3]],
@@ -199,39 +194,28 @@ def _log_static(episode: dict, meta: dict) -> None:
 
 def _log_series(episode: dict) -> None:
     """Every action entry, joint and the phase as time series, sent as columns at once."""
-    import rerun as rr
-
-    from services.policy.dataset import ACTION_NAMES
-
     indexes = [rr.TimeColumn("frame", sequence=episode["frame_index"]),
                rr.TimeColumn("sim", duration=episode["timestamp"].astype(np.float64))]
     for k, side in enumerate(d.SIDES):
         for j, name in enumerate(ACTION_NAMES):
             rr.send_columns(f"action/{side}/{name}", indexes=indexes,
                             columns=rr.Scalars.columns(scalars=episode["action"][:, k, j].astype(np.float64)))
+    state = episode["observation.state"].astype(np.float64)
     for j, name in enumerate(d.CANONICAL_JOINT_NAMES):
-        rr.send_columns(f"state/{name}", indexes=indexes,
-                        columns=rr.Scalars.columns(scalars=episode["observation.state"][:, j].astype(np.float64)))
-    rr.send_columns("phase", indexes=indexes, columns=rr.Scalars.columns(scalars=episode["phase"].astype(np.float64)))
+        rr.send_columns(f"state/{name}", indexes=indexes, columns=rr.Scalars.columns(scalars=state[:, j]))
+    rr.send_columns("phase", indexes=indexes,
+                    columns=rr.Scalars.columns(scalars=episode["phase"].astype(np.float64)))
 
 
 class _RobotModel:
     """The URDF in Rerun, posed from the measured joints (as the robot service shows it live)."""
 
     def __init__(self):
-        from rerun.urdf import UrdfTree
-
-        from shared.robot.urdf import URDF_PATH
-
         self.tree = UrdfTree.from_file_path(URDF_PATH)
         self.tree.log_urdf_to_recording()
         self.joints = [j for j in self.tree.joints() if j.joint_type in ("revolute", "continuous")]
 
     def log(self, q: np.ndarray) -> None:
-        import rerun as rr
-
-        from shared.robot.kinematics import RobotKinematics
-
         positions = RobotKinematics.all_joint_positions(q)
         for joint in self.joints:
             rr.log(f"transforms/{joint.name}", joint.compute_transform(positions[joint.name], clamp=False))

@@ -176,8 +176,9 @@ def _resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 def pose_matrices(poses) -> np.ndarray:
     """(…, 7) xyz + quat xyzw → (…, 4, 4) transforms."""
     poses = np.asarray(poses, dtype=np.float64)
-    T = np.zeros(poses.shape[:-1] + (4, 4))
-    T[..., :3, :3] = Rotation.from_quat(poses[..., 3:].reshape(-1, 4)).as_matrix().reshape(poses.shape[:-1] + (3, 3))
+    batch = poses.shape[:-1]
+    T = np.zeros(batch + (4, 4))
+    T[..., :3, :3] = Rotation.from_quat(poses[..., 3:].reshape(-1, 4)).as_matrix().reshape(batch + (3, 3))
     T[..., :3, 3] = poses[..., :3]
     T[..., 3, 3] = 1.0
     return T
@@ -398,10 +399,12 @@ def action_from_vector(cfg: ObservationConfig, vector, pre_manipulation, current
     return out
 
 
-def episode_observations(cfg: ObservationConfig, episode: dict, kinematics, progress=None) -> dict[str, np.ndarray]:
+def episode_observations(cfg: ObservationConfig, episode: dict, kinematics,
+                         progress=None) -> dict[str, np.ndarray]:
     """Observations and action targets of a whole recorded episode (services.policy.dataset
-    `Dataset.episode`), frame by frame through build_observation: {"images" (T, n, H, W, 3),
-    "state" (T, d), "boxes" (T, n, 4), "action" (T, d)}. progress: an optional callable per frame."""
+    `Dataset.episode`) through the functions build_observation uses, the vectors batched:
+    {"images" (T, n, H, W, 3), "boxes" (T, n, 4), "state" (T, d), "action" (T, d)}.
+    progress: an optional callable, called with each frame's index."""
     length = len(episode["frame_index"])
     images = np.empty((length, *cfg.image_shape), dtype=np.uint8)
     boxes = np.empty((length, cfg.image_shape[0], 4), dtype=np.int64)

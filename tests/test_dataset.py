@@ -70,7 +70,8 @@ def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("dataset")
     rng = np.random.default_rng(0)
     with DatasetWriter(root) as writer:
-        sent = [record(writer, rng, 12), record(writer, rng, 8, "take the mug", success=False, seed=8, object="mug"),
+        sent = [record(writer, rng, 12),
+                record(writer, rng, 8, "take the mug", success=False, seed=8, object="mug"),
                 record(writer, rng, 1, "grasp the cup", sides=["left", "right"], seed=9)]
         assert writer.num_episodes == 3
     return root, sent
@@ -130,8 +131,8 @@ def test_stats_aggregate_every_frame(recorded):
     assert np.asarray(stats["phase"]["mean"]).shape == (1,)
     image = {k: np.asarray(v) for k, v in stats[IMAGE_KEY].items()}
     assert image["mean"].shape == (3, 1, 1) and 0.0 <= image["min"].min() <= image["max"].max() <= 1.0
-    expected_red = np.mean([make_image(t)[::4, ::4, 0].mean() / 255 for frames in sent for t in range(len(frames))])
-    assert image["mean"][0, 0, 0] == pytest.approx(expected_red, abs=1e-9)
+    red = [make_image(t)[::4, ::4, 0].mean() / 255 for frames in sent for t in range(len(frames))]
+    assert image["mean"][0, 0, 0] == pytest.approx(np.mean(red), abs=1e-9)
 
 
 # --------------------------------------------------------------------------- the LeRobot layout
@@ -166,12 +167,13 @@ def test_data_files_have_lerobots_columns_and_types(recorded):
     root, _ = recorded
     info = json.loads((root / "meta/info.json").read_text())
     for row in Dataset(root).episodes:
-        path = root / info["data_path"].format(chunk_index=row["data/chunk_index"], file_index=row["data/file_index"])
-        schema = pq.read_schema(path)
+        schema = pq.read_schema(root / info["data_path"].format(chunk_index=row["data/chunk_index"],
+                                                                file_index=row["data/file_index"]))
         columns = [k for k, f in info["features"].items() if f["dtype"] != "video"]
         assert schema.names == columns
         assert schema.field("observation.state").type == pa.list_(pa.float32(), 24)
-        assert pa.types.is_list(schema.field("action").type) and pa.types.is_list(schema.field("action").type.value_type)
+        action = schema.field("action").type
+        assert pa.types.is_list(action) and pa.types.is_list(action.value_type)
         assert schema.field("phase").type == pa.int64() and schema.field("timestamp").type == pa.float32()
         hf = json.loads(schema.metadata[b"huggingface"])["info"]["features"]
         assert hf["action"] == {"shape": [2, 13], "dtype": "float32", "_type": "Array2D"}

@@ -264,9 +264,8 @@ def test_episode_observations_equal_frame_by_frame_ones(kin):
             np.testing.assert_array_equal(batch["images"][t], single["images"])
             np.testing.assert_array_equal(batch["boxes"][t], single["boxes"])
             np.testing.assert_allclose(batch["state"][t], single["state"], rtol=0, atol=1e-7)
-            np.testing.assert_allclose(
-                batch["action"][t], ob.action_vector(cfg, episode["action"][t], episode["pre_manipulation_pose"][t]),
-                rtol=0, atol=1e-7)
+            action = ob.action_vector(cfg, episode["action"][t], episode["pre_manipulation_pose"][t])
+            np.testing.assert_allclose(batch["action"][t], action, rtol=0, atol=1e-7)
 
 
 def test_build_observation_cost(kin):

@@ -427,7 +427,8 @@ class DatasetWriter:
 
     `add_frame(frame)` takes every key of FRAME_KEYS (the LeRobot index columns are filled here);
     `save_episode(task, meta)` commits the episode and returns its index; `discard_episode()`
-    drops it (a failed attempt that is not kept). One writer per dataset at a time (a lock file).
+    drops it (a failed attempt that is not kept; also the way out after a failed save). One
+    writer per dataset at a time (an exclusive lock on its folder).
     """
 
     def __init__(self, root, fps: int = DEFAULT_FPS, robot_type: str = "ofa_dual_rm65", resume: bool = True,
@@ -550,8 +551,8 @@ class DatasetWriter:
             if key == "phase" and int(array.reshape(-1)[0]) not in (PHASE_ARRIVAL, PHASE_MANIPULATION):
                 raise ValueError(f"phase must be {PHASE_ARRIVAL} or {PHASE_MANIPULATION}, got {array}")
             return array.astype(np.int64).reshape(shape)
-        if not np.all(np.isfinite(array)):
-            raise ValueError(f"{key}: values must be finite")
+        if not np.issubdtype(array.dtype, np.number) or not np.all(np.isfinite(array)):
+            raise ValueError(f"{key}: values must be finite numbers")
         return array.astype(np.float32).reshape(shape)
 
     def _start_episode(self) -> None:
