@@ -250,8 +250,16 @@ def test_bad_frames_and_metadata_are_refused(tmp_path):
             writer.save_episode("grasp the cup", {"success": True})
         with pytest.raises(ValueError, match="sides"):
             writer.save_episode("grasp the cup", {**META, "sides": ["middle"]})
-        assert writer.save_episode("grasp the cup", {**META, "attempt": 2}) == 0
-    assert Dataset(tmp_path).episodes[0]["attempt"] == 2
+        with pytest.raises(ValueError, match="JSON"):
+            writer.save_episode("grasp the cup", {**META, "final": {"height": float("nan")}})
+        final = {"success": True, "height": 0.12, "held_for": 1.5}
+        assert writer.save_episode("grasp the cup", {**META, "attempt": 2, "final": final}) == 0
+        writer.add_frame(good)
+        with pytest.raises(ValueError, match="earlier episodes"):
+            writer.save_episode("grasp the cup", {**META, "attempt": [1, 2]})
+        assert writer.episodes[0]["final"] == final
+    episode = Dataset(tmp_path).episodes[0]
+    assert episode["attempt"] == 2 and episode["final"] == final
 
 
 def test_one_writer_at_a_time_and_no_silent_overwrite(tmp_path):

@@ -409,7 +409,10 @@ def _load_tasks(root: Path) -> list[str]:
 def _episodes_table(rows: list[dict]) -> pa.Table:
     """The episodes table; a column for every key any row has (null where a row lacks it)."""
     keys = list(dict.fromkeys(k for row in rows for k in row))
-    return pa.table({k: [row.get(k) for row in rows] for k in keys})
+    try:
+        return pa.table({k: [row.get(k) for row in rows] for k in keys})
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as error:
+        raise ValueError(f"episode meta does not fit the earlier episodes' columns: {error}") from None
 
 
 def _public_meta(row: dict) -> dict:
@@ -515,6 +518,11 @@ class DatasetWriter:
         return sum(r["length"] for r in self._rows)
 
     @property
+    def episodes(self) -> list[dict]:
+        """The committed episodes' metadata (as Dataset.episodes)."""
+        return [_public_meta(r) for r in self._rows]
+
+    @property
     def frames_in_episode(self) -> int:
         """Frames added to the episode in progress."""
         return len(self._episode["phase"]) if self._episode else 0
@@ -569,7 +577,8 @@ class DatasetWriter:
     def save_episode(self, task: str, meta: dict) -> int:
         """Commit the episode in progress; returns its episode index. meta: success (bool), seed
         (int), split (str), sides (list of "left"/"right"), object (str), and optionally more
-        scalar or list-of-str entries, kept as columns of the episodes table."""
+        JSON data (scalars, lists, dicts), kept as columns of the episodes table; an entry must
+        keep its type from episode to episode."""
         self._check_open()
         if not self.frames_in_episode:
             raise ValueError("no frames to save: add_frame first")
@@ -697,12 +706,11 @@ def _checked_meta(meta: dict) -> dict:
     for key, value in meta.items():
         if key in out:
             continue
-        if isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value):
-            out[key] = list(value)
-        elif isinstance(value, (bool, int, float, str)) or value is None:
-            out[key] = value
-        else:
-            raise ValueError(f"episode meta {key!r}: only scalars and lists of strings are kept")
+        try:
+            json.dumps(value, allow_nan=False)
+        except (TypeError, ValueError):
+            raise ValueError(f"episode meta {key!r} must be finite JSON data (scalars, lists, dicts)") from None
+        out[key] = value
     return out
 
 
