@@ -250,6 +250,40 @@ def cmd_demo(args) -> int:
     return run_demo(args.run_id or new_run_id(), Path(args.runs))
 
 
+def cmd_collect(args) -> int:
+    from ofa.collect import collect
+    from shared.log import setup_logging
+
+    setup_logging("collect", level="WARNING")
+    result = collect(args.task, args.episodes, Path(args.out), seed=args.seed, split=args.split,
+                     keep_failures=args.keep_failures, runs_root=Path(args.runs))
+    log = result.pop("attempt_log")
+    if args.json:
+        print(json.dumps({**result, "attempt_log": log}, indent=2))
+    else:
+        print(f"{result['task']}: {result['episodes']} episodes in {args.out} "
+              f"({result['successes']}/{result['attempts']} attempts succeeded this run, "
+              f"{result['episodes_per_minute']:.1f} episodes/min)")
+    return EXIT_OK if result["episodes"] >= args.episodes else EXIT_FAILED
+
+
+def cmd_dataset(args) -> int:
+    from ofa import dataset_cli
+
+    if args.action == "info":
+        return dataset_cli.info(args.root)
+    return dataset_cli.view(args.root, args.episode, save=args.save)
+
+
+def cmd_train(args) -> int:
+    """Parsed here, not in build_parser: the trainer's arguments live with it, and importing it
+    (torch) for every ofa command would slow them all down."""
+    from services.policy.train import add_train_arguments, train_main
+
+    parser = add_train_arguments(argparse.ArgumentParser(prog="ofa train", description="train a policy"))
+    return train_main(parser.parse_args(args.train_args))
+
+
 def cmd_bench(args) -> int:
     from ofa.bench import run_bench
 
@@ -326,6 +360,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--check", action="store_true", help="only report files that differ")
     p.set_defaults(func=cmd_deploy)
 
+    p = sub.add_parser("collect", help="record demonstrations of a task through the runtime (LeRobot v3.0)")
+    p.add_argument("task", help="grasp_cup, take_mug, hold_scanner, catch_loopy, pinch_toy, grasp_sanitizer, lift_tray")
+    p.add_argument("--episodes", type=int, required=True, help="successful episodes wanted in the dataset")
+    p.add_argument("--out", required=True, help="dataset folder (resumed when it exists)")
+    p.add_argument("--seed", type=int, default=0, help="first scene seed")
+    p.add_argument("--split", default="in", choices=["in", "position", "background"])
+    p.add_argument("--keep-failures", action="store_true", help="keep failed attempts, flagged success=false")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("dataset", help="inspect a dataset: info, or view an episode in Rerun")
+    p.add_argument("action", choices=["info", "view"])
+    p.add_argument("root")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--save", default=None, help="view: write the replay to this .rrd instead of a viewer")
+    p.set_defaults(func=cmd_dataset)
+
+    p = sub.add_parser("train", help="train a policy (ofa, its ablations, act) on a dataset (ofa train --help)",
+                       add_help=False)
+    p.add_argument("train_args", nargs=argparse.REMAINDER)
+    p.set_defaults(func=cmd_train)
+
     p = sub.add_parser("demo", help="the main job: bring the runtime up, run the demo, shut down (make demo)")
     _add_run_args(p)
     p.set_defaults(func=cmd_demo)
@@ -343,6 +400,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:  # the trainer parses its own arguments (see cmd_train)
+        return cmd_train(argparse.Namespace(train_args=argv[1:]))
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

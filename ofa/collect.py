@@ -153,7 +153,8 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
         truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
         status = detector.update(t, truth["position"], truth["quaternion_xyzw"])
     meta = {"seed": seed, "split": split, "success": bool(status.success), "object": spec.object,
-            "sides": list(pm.sides), "pre_manipulation": pm.name, "final": status.to_json()}
+            "sides": list(pm.sides), "pre_manipulation": pm.name, "lift_height": round(status.height, 4),
+            "held_for_s": round(status.held_for, 3)}
     if status.success or keep_failures:
         writer.save_episode(spec.instruction, meta)
     else:
@@ -163,13 +164,13 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
 
 def collect(task: str, episodes: int, out: Path, seed: int = 0, split: str = "in", keep_failures: bool = False,
             max_attempts: int | None = None, runs_root: Path = Path("runs"), progress: bool = True) -> dict:
-    from services.policy.dataset import DatasetWriter
+    from services.policy.dataset import INFO_PATH, Dataset, DatasetWriter
 
     task_spec(task)  # unknown task -> a clear error before anything starts
+    previous = Dataset(out).episodes if (Path(out) / INFO_PATH).is_file() else []
+    done = sum(1 for e in previous if e.get("success"))
+    next_seed = max([seed - 1, *(e["seed"] for e in previous)]) + 1  # resume after the last saved attempt
     writer = DatasetWriter(Path(out), fps=FPS, resume=True)
-    done = sum(1 for e in writer.episodes if e.get("success")) if hasattr(writer, "episodes") else writer.num_episodes
-    seeds_used = [e.get("seed", -1) for e in getattr(writer, "episodes", [])]
-    next_seed = max([seed - 1, *seeds_used]) + 1
     max_attempts = max_attempts or 2 * episodes + 5
     run_id = f"collect-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
     launcher = Launcher(LaunchOptions(run_id=run_id, runs_root=runs_root, zenoh_port=free_port(), rerun=False), COLLECT_GRAPH)
@@ -191,7 +192,7 @@ def collect(task: str, episodes: int, out: Path, seed: int = 0, split: str = "in
             done += bool(meta.get("success"))
             bar.update(bool(meta.get("success")))
             tqdm.write(f"  seed {next_seed}: {'success' if meta.get('success') else 'FAILED'} "
-                       f"{meta.get('error') or meta.get('final', '')}")
+                       f"{meta.get('error') or 'lifted %.3f m, held %.1f s' % (meta['lift_height'], meta['held_for_s'])}")
             next_seed += 1
         bar.close()
     finally:

@@ -1,0 +1,257 @@
+"""The task state machine: LOCATE → POSE → PRE_MANIPULATION → PLAN → MOVE → MANIPULATE → VERIFY.
+
+Pure core: every service call goes through a :class:`Ports` object (the node wires it to the
+bus; tests may wire it to anything), so the sequencing, timeouts, retries, abort and failure
+reporting are plain Python. Each stage runs in a worker thread while the caller's thread
+watches three things: the stage's deadline, the abort flag, and the liveliness of the services
+the stage needs — a service that dies mid-stage fails the task at once, naming the service and
+the stage, instead of waiting out a timeout.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+from shared.errors import OfaError, RequestError
+from shared.objects.catalog import load_catalog
+from shared.objects.scenes import TaskSpec, task_for_instruction, task_spec, tasks
+
+STAGES = ("LOCATE", "POSE", "PRE_MANIPULATION", "PLAN", "MOVE", "MANIPULATE", "VERIFY")
+
+
+@dataclass(frozen=True)
+class StagePolicy:
+    timeout_s: float
+    retries: int
+    needs: tuple[str, ...]          # services that must stay alive during the stage
+
+
+STAGE_POLICIES: dict[str, StagePolicy] = {
+    "LOCATE": StagePolicy(10.0, 2, ("perception",)),
+    "POSE": StagePolicy(10.0, 1, ("perception",)),
+    "PRE_MANIPULATION": StagePolicy(10.0, 0, ("planner",)),
+    "PLAN": StagePolicy(20.0, 1, ("planner",)),
+    "MOVE": StagePolicy(60.0, 0, ("robot",)),
+    "MANIPULATE": StagePolicy(120.0, 0, ("policy", "robot")),
+    "VERIFY": StagePolicy(20.0, 0, ("perception",)),
+}
+
+
+class TaskFailed(OfaError):
+    code = "task_failed"
+
+
+class TaskAborted(OfaError):
+    code = "aborted"
+
+
+class Ports(Protocol):
+    """What the state machine needs from the rest of the runtime."""
+
+    def alive(self) -> set[str]: ...
+    def locate(self, obj: str) -> dict: ...
+    def pose(self, obj: str, track: bool = False) -> dict: ...
+    def pre_manipulation(self, obj: str, pose: dict, hands: list[str]) -> dict: ...
+    def plan(self, goal: dict) -> Any: ...                  # a JointTrajectory
+    def execute(self, trajectory, timeout_s: float) -> dict: ...
+    def manipulate(self, request: dict, timeout_s: float) -> dict: ...
+    def hold(self) -> None: ...
+    def abort_policy(self) -> None: ...
+
+
+@dataclass
+class TaskRequest:
+    task: TaskSpec
+    timeout_s: float
+
+    @property
+    def object(self) -> str:
+        return self.task.object
+
+
+def parse_request(body: Any, default_timeout_s: float = 300.0) -> TaskRequest:
+    """``{"instruction": "grasp the cup"}`` or ``{"task": "grasp_cup"}``, optional ``timeout_s``."""
+    if not isinstance(body, dict):
+        raise RequestError("the task request must be a JSON object")
+    unknown = set(body) - {"instruction", "task", "timeout_s"}
+    if unknown:
+        raise RequestError(f"unknown fields {sorted(unknown)}; expected instruction or task, and timeout_s")
+    timeout = body.get("timeout_s", default_timeout_s)
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout <= 3600:
+        raise RequestError(f"timeout_s must be a number of seconds in (0, 3600], got {timeout!r}")
+    if "task" in body:
+        name = body["task"]
+        if not isinstance(name, str) or name not in tasks():
+            raise RequestError(f"unknown task {name!r}", code="unknown_task", known=sorted(tasks()))
+        return TaskRequest(task_spec(name), float(timeout))
+    instruction = body.get("instruction")
+    if not isinstance(instruction, str) or not instruction.strip():
+        raise RequestError('the request needs {"instruction": "..."} or {"task": "..."}')
+    if len(instruction) > 500:
+        raise RequestError("the instruction is longer than 500 characters")
+    try:
+        return TaskRequest(task_for_instruction(instruction), float(timeout))
+    except ValueError:
+        catalog = load_catalog()
+        known = sorted(task_spec(t).object for t in tasks())
+        raise RequestError(f"the instruction {instruction!r} names no known object", code="unknown_object",
+                           known_objects=known,
+                           aliases={o: list(catalog.get(o).aliases) for o in known},
+                           instructions=[task_spec(t).instruction for t in sorted(tasks())]) from None
+
+
+@dataclass
+class StageRecord:
+    name: str
+    ok: bool
+    ms: float
+    detail: str = ""
+    attempts: int = 1
+    data: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "ok": self.ok, "ms": round(self.ms, 1), "detail": self.detail,
+                "attempts": self.attempts}
+
+
+class TaskRunner:
+    """Runs one task. ``progress(stage, detail, elapsed_s)`` is called as stages start and end."""
+
+    def __init__(self, ports: Ports, request: TaskRequest, progress: Callable[[str, str, float], None] | None = None,
+                 policies: dict[str, StagePolicy] | None = None, verify: Callable | None = None):
+        self.ports = ports
+        self.request = request
+        self.progress = progress or (lambda *a: None)
+        self.policies = policies or STAGE_POLICIES
+        self.verify_fn = verify
+        self.abort_event = threading.Event()
+        self.stages: list[StageRecord] = []
+        self.t0 = time.monotonic()
+        self.current: str | None = None
+
+    # ------------------------------------------------------------------ control
+    def abort(self) -> None:
+        self.abort_event.set()
+
+    def elapsed(self) -> float:
+        return time.monotonic() - self.t0
+
+    # ------------------------------------------------------------------ the stages
+    def run(self) -> dict:
+        obj, hands = self.request.object, list(self.request.task.hands)
+        result = {"ok": False, "success": False, "task": self.request.task.name, "object": obj, "error": None}
+        try:
+            self.stage("LOCATE", lambda: self.ports.locate(obj), describe=lambda r: f"found {obj} (confidence {r.get('confidence', r.get('score', 0)):.2f})")
+            pose = self.stage("POSE", lambda: self.ports.pose(obj), describe=lambda r: f"score {r.get('score', 0):.2f}")
+            pm = self.stage("PRE_MANIPULATION", lambda: self.ports.pre_manipulation(obj, pose, hands),
+                            describe=lambda r: f"candidate {r['candidates'][0].get('name', '?')} for {hands}")
+            trajectory = self.stage("PLAN", lambda: self.ports.plan({"pre_manipulation": pm["candidates"][0], "object": obj,
+                                                                     "pose": pose}),
+                                    describe=lambda t: f"{t.duration:.2f} s trajectory, {len(t.time)} points")
+            self.stage("MOVE", lambda: self.ports.execute(trajectory, self.policies["MOVE"].timeout_s),
+                       describe=lambda r: f"arrived (error {r.get('final_error_rad', 0):.4f} rad)")
+            manip = self.stage("MANIPULATE", lambda: self.ports.manipulate(
+                {"task": self.request.task.name, "object": obj, "pre_manipulation": pm["candidates"][0]},
+                self.policies["MANIPULATE"].timeout_s), describe=lambda r: f"{r.get('steps', 0)} steps, {r.get('stopped', '')}")
+            verdict = self.stage("VERIFY", lambda: self.verify(pose, manip), describe=lambda v: v.get("detail", ""))
+            result.update(ok=True, success=bool(verdict.get("success")))
+            if not result["success"]:
+                result["error"] = f"verify: {verdict.get('detail', 'the task did not succeed')}"
+        except TaskAborted as exc:
+            result.update(error=exc.message, aborted=True)
+            self._safe_hold()
+        except TaskFailed as exc:
+            result.update(error=exc.message, failed_stage=exc.details.get("stage"))
+            self._safe_hold()
+        result["stages"] = [s.to_json() for s in self.stages]
+        result["elapsed_s"] = round(self.elapsed(), 3)
+        self.progress("DONE" if result["success"] else ("ABORTED" if result.get("aborted") else "FAILED"),
+                      result.get("error") or "success", self.elapsed())
+        return result
+
+    def verify(self, pose: dict, manip: dict) -> dict:
+        if self.verify_fn is not None:
+            return self.verify_fn(self.request, pose, manip, self.ports)
+        return {"success": bool(manip.get("success")), "detail": "reported by the policy"}
+
+    def _safe_hold(self) -> None:
+        try:
+            if "robot" in self.ports.alive():
+                self.ports.hold()
+            if "policy" in self.ports.alive():
+                self.ports.abort_policy()
+        except Exception:
+            pass  # the failure is already being reported; holding is best effort
+
+    def stage(self, name: str, fn: Callable[[], Any], describe: Callable[[Any], str] = lambda r: "") -> Any:
+        """Run one stage with its timeout, retries, abort and liveliness checks."""
+        policy = self.policies[name]
+        self.current = name
+        start = time.monotonic()
+        self.progress(name, "started", self.elapsed())
+        last_error = None
+        for attempt in range(1, policy.retries + 2):
+            self._check_abort(name)
+            missing = [s for s in policy.needs if s not in self.ports.alive()]
+            if missing:
+                self._fail(name, start, f"{', '.join(missing)} not running", attempt)
+            try:
+                value = self._run_watched(name, fn, policy)
+            except _ServiceDied as exc:
+                self._fail(name, start, f"the {exc.service} service died during {name}", attempt)
+            except TaskAborted:
+                self.stages.append(StageRecord(name, False, (time.monotonic() - start) * 1e3, "aborted", attempt))
+                raise
+            except OfaError as exc:
+                last_error = exc
+                if exc.code in ("unknown_object", "bad_request", "unsafe_command", "estopped"):
+                    break  # retrying cannot help
+                continue
+            detail = describe(value) if value is not None else ""
+            self.stages.append(StageRecord(name, True, (time.monotonic() - start) * 1e3, detail, attempt))
+            self.progress(name, detail, self.elapsed())
+            return value
+        self._fail(name, start, f"{name} failed: {last_error.message} ({last_error.code})", attempt)
+
+    def _run_watched(self, name: str, fn, policy: StagePolicy):
+        future: Future = Future()
+
+        def work():
+            try:
+                future.set_result(fn())
+            except BaseException as exc:  # handed to the watching thread
+                future.set_exception(exc)
+
+        threading.Thread(target=work, name=f"stage:{name}", daemon=True).start()
+        deadline = time.monotonic() + policy.timeout_s
+        while True:
+            try:
+                return future.result(timeout=0.05)
+            except TimeoutError:
+                pass
+            if self.abort_event.is_set():
+                raise TaskAborted(f"aborted during {name}", stage=name)
+            for service in policy.needs:
+                if service not in self.ports.alive():
+                    raise _ServiceDied(service)
+            if time.monotonic() > deadline:
+                raise OfaError(f"no result within {policy.timeout_s:g} s", code="stage_timeout")
+
+    def _check_abort(self, name: str) -> None:
+        if self.abort_event.is_set():
+            raise TaskAborted(f"aborted before {name}", stage=name)
+
+    def _fail(self, name: str, start: float, message: str, attempts: int):
+        self.stages.append(StageRecord(name, False, (time.monotonic() - start) * 1e3, message, attempts))
+        self.progress(name, message, self.elapsed())
+        raise TaskFailed(message, stage=name)
+
+
+class _ServiceDied(Exception):
+    def __init__(self, service: str):
+        super().__init__(service)
+        self.service = service
