@@ -31,6 +31,14 @@ START_PRE_MANIPULATION = "pre_manipulation"
 START_INITIAL = "initial"
 
 
+def _freeze_lists(config) -> None:
+    """Lists (from JSON or a CLI) become tuples, so that configs compare and hash by value."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, list):
+            object.__setattr__(config, f.name, tuple(value))
+
+
 @dataclass(frozen=True)
 class ObservationSettings:
     """What ``shared.observation.ObservationConfig`` is built from (same field names)."""
@@ -41,6 +49,14 @@ class ObservationSettings:
     crop_size: int = 96                 # px, the square hand-focus crop (one per side)
     full_image_size: tuple[int, int] = (192, 108)  # (W, H) px: the 640x360 head image, 16:9
     enlarge: float = 2.0                # the hand's box is enlarged 2x (paper §3.4)
+
+    def __post_init__(self):
+        _freeze_lists(self)
+        if self.sides is not None:      # canonical order, as shared.observation keeps them
+            order = ("left", "right")
+            if not self.sides or not set(self.sides) <= set(order) or len(set(self.sides)) != len(self.sides):
+                raise ValueError(f"sides must be distinct names among {order}, got {self.sides!r}")
+            object.__setattr__(self, "sides", tuple(s for s in order if s in self.sides))
 
     def with_sides(self, sides) -> "ObservationSettings":
         return dataclasses.replace(self, sides=tuple(sides))
@@ -70,6 +86,9 @@ class ModelConfig:
     n_vae_encoder_layers: int = 2       # over [CLS, proprio, action chunk], training only
     latent_dim: int = 32
     dropout: float = 0.1
+
+    def __post_init__(self):
+        _freeze_lists(self)
 
 
 @dataclass(frozen=True)
@@ -117,6 +136,7 @@ class PolicyConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def __post_init__(self):
+        _freeze_lists(self)
         if self.chunk_size < 1:
             raise ValueError("chunk_size must be ≥ 1")
         if not set(self.phases) <= {ARRIVAL, MANIPULATION} or not self.phases:
@@ -172,8 +192,7 @@ def make_config(method: str, **overrides) -> PolicyConfig:
     base = PolicyConfig(**{k: v for k, v in top.items() if k not in SECTIONS})
     for name in SECTIONS:
         current = top.get(name, getattr(base, name))
-        changes = {k: _coerce_like(getattr(current, k), v) for k, v in sections[name].items()}
-        top[name] = dataclasses.replace(current, **changes)
+        top[name] = dataclasses.replace(current, **sections[name])
     return PolicyConfig(**top)
 
 
@@ -199,13 +218,6 @@ def _field_names(section: str) -> set[str]:
     return {f.name for f in dataclasses.fields(cls)}
 
 
-def _coerce_like(current, value):
-    """Lists from JSON or a CLI become tuples where the default is a tuple."""
-    if isinstance(current, tuple) and isinstance(value, list):
-        return tuple(value)
-    return value
-
-
 def _from_dict(cls, data: dict, where: str):
     """Rebuild a (nested, frozen) config dataclass from its ``asdict`` form, strictly."""
     if not isinstance(data, dict):
@@ -220,7 +232,5 @@ def _from_dict(cls, data: dict, where: str):
         kind = hints[name]
         if dataclasses.is_dataclass(kind):
             value = _from_dict(kind, value, f"{where}.{name}")
-        elif isinstance(value, list):
-            value = tuple(value)
         values[name] = value
     return cls(**values)
