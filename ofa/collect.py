@@ -14,10 +14,8 @@ episode and the next run resumes after it.
 
 from __future__ import annotations
 
-import threading
 import time
 import uuid
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +27,8 @@ from ofa.expert import FPS, Expert
 from shared.bus import Bus
 from shared.errors import OfaError
 from shared.geometry import pose_from_transform, transform_from_pose
-from shared.messages import CameraFrame, RobotState, ServoTarget
+from shared.messages import ServoTarget
+from shared.observer import Observer, ObserverTimeout
 from shared.objects.scenes import task_spec
 from shared.robot import description as d
 from shared.robot.kinematics import RobotKinematics
@@ -44,69 +43,29 @@ COLLECT_GRAPH = (
 WAIT_S = 30.0
 
 
-class CollectError(RuntimeError):
-    pass
+class Recorder(Observer):
+    """Listens to the runtime: camera frames and robot states (matched by stamp, see
+    ``shared.observer``) and every servo command on ``robot/servo`` — the recorded actions."""
 
+    def __init__(self, bus: Bus):
+        super().__init__(bus)
+        self.commands: list[ServoTarget] = []
+        bus.subscribe(bus.keys.robot_servo, self._on_command, decode=ServoTarget, keep_last=8)
 
-@dataclass
-class Recorder:
-    """Pairs each servo command with the camera frame and robot state it was decided on.
-
-    Subscribes to the head-left camera, the robot state and ``robot/servo``; the frames it
-    assembles hold the observation at the command's stamp and the command as the action.
-    """
-
-    bus: Bus
-    frames: dict = field(default_factory=dict)        # stamp (rounded) -> CameraFrame
-    states: dict = field(default_factory=dict)        # stamp (rounded) -> RobotState
-    latest_state: RobotState | None = None
-    commands: list = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    changed: threading.Condition = None
-
-    def __post_init__(self):
-        self.changed = threading.Condition(self.lock)
-        k = self.bus.keys
-        self.bus.subscribe(k.camera("left"), self._on_frame, decode=CameraFrame, keep_last=4)
-        self.bus.subscribe(k.robot_state, self._on_state, decode=RobotState, keep_last=64)
-        self.bus.subscribe(k.robot_servo, self._on_command, decode=ServoTarget, keep_last=8)
-
-    @staticmethod
-    def key(stamp: float) -> int:
-        return int(round(stamp * 1e6))
-
-    def _on_frame(self, frame: CameraFrame, _k):
-        with self.changed:
-            self.frames[self.key(frame.stamp)] = frame
-            self.changed.notify_all()
-
-    def _on_state(self, state: RobotState, _k):
-        with self.changed:
-            self.states[self.key(state.stamp)] = state
-            self.latest_state = state
-            self.changed.notify_all()
-
-    def _on_command(self, cmd: ServoTarget, _k):
+    def _on_command(self, cmd: ServoTarget, _key: str) -> None:
         with self.changed:
             self.commands.append(cmd)
             self.changed.notify_all()
 
-    def clear(self):
+    def clear(self) -> None:
+        super().clear()
         with self.changed:
-            self.frames.clear()
-            self.states.clear()
             self.commands.clear()
 
-    def wait(self, predicate, what: str, timeout: float = WAIT_S):
+    def command(self, seq: int) -> ServoTarget:
+        self.wait_for(lambda: any(c.seq == seq for c in self.commands), f"servo command {seq} on the bus")
         with self.changed:
-            if not self.changed.wait_for(predicate, timeout):
-                raise CollectError(f"timed out waiting for {what}")
-
-    def observation_at(self, stamp: float) -> tuple[CameraFrame, RobotState]:
-        key = self.key(stamp)
-        self.wait(lambda: key in self.frames and key in self.states, f"the camera frame and state at t={stamp:.3f}")
-        with self.lock:
-            return self.frames[key], self.states[key]
+            return next(c for c in self.commands if c.seq == seq)
 
 
 def _rows(poses: dict) -> np.ndarray:
@@ -123,8 +82,8 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
     detector = SuccessDetector.for_task(task, truth["position"])
     T_object = transform_from_pose(truth["position"], truth["quaternion_xyzw"])
-    recorder.wait(lambda: recorder.latest_state is not None and recorder.latest_state.stamp == 0.0,
-                  "the robot state after the reset")
+    recorder.wait_for(lambda: recorder.latest_state is not None and recorder.latest_state.stamp == 0.0,
+                      "the robot state after the reset")
     expert = Expert(task, np.random.default_rng([seed, 0xE4]))
     steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin)
     start_palms = {s: transform_from_pose(recorder.latest_state.palm_poses[i, :3], recorder.latest_state.palm_poses[i, 3:])
@@ -132,9 +91,11 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     pre_manipulation = _rows({s: pm.poses.get(s, start_palms[s]) for s in d.SIDES})
     t, status = 0.0, None
     for k, step in enumerate(steps):
-        frame, state = recorder.observation_at(t)
+        frame, state = recorder.at(t)
         seq = seq_base + k
-        action = np.concatenate([step.poses, step.hands], axis=1).astype(np.float32)
+        bus.put(bus.keys.robot_servo, ServoTarget(seq, t, 1.0 / FPS, "palm", list(pm.sides), step.poses[None], step.hands[None]))
+        command = recorder.command(seq)  # the action is what went out on the bus
+        action = np.concatenate([command.poses[0], command.hands[0]], axis=1).astype(np.float32)
         writer.add_frame({
             "observation.images.head_left": np.asarray(frame.rgb),
             "observation.state": np.asarray(state.position, dtype=np.float32),
@@ -146,10 +107,7 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
             "phase": np.int64(step.phase),
             "object_pose": np.array(truth["position"] + truth["quaternion_xyzw"], dtype=np.float32),
         })
-        bus.put(bus.keys.robot_servo, ServoTarget(seq, t, 1.0 / FPS, "palm", list(pm.sides), step.poses[None], step.hands[None]))
-        recorder.wait(lambda: recorder.latest_state is not None and recorder.latest_state.servo_done >= seq,
-                      f"the robot to finish servo step {seq}")
-        t = recorder.latest_state.stamp
+        t = recorder.wait_servo_done(seq).stamp
         truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
         status = detector.update(t, truth["position"], truth["quaternion_xyzw"])
     meta = {"seed": seed, "split": split, "success": bool(status.success), "object": spec.object,
@@ -185,7 +143,7 @@ def collect(task: str, episodes: int, out: Path, seed: int = 0, split: str = "in
             try:
                 meta = record_episode(launcher.bus, recorder, writer, task, next_seed, split, kin,
                                       seq_base=attempts * 100_000, keep_failures=keep_failures)
-            except (OfaError, CollectError, ValueError) as exc:
+            except (OfaError, ObserverTimeout, ValueError) as exc:
                 writer.discard_episode()
                 meta = {"seed": next_seed, "success": False, "error": str(exc)}
             results.append(meta)

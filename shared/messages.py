@@ -168,3 +168,17 @@ class ServoTarget:
         _require(self.dt > 0, f"dt must be > 0, got {self.dt}")
         _require(self.frame in ("palm", "wrist"), f"frame must be palm or wrist, got {self.frame!r}")
         _require(set(self.sides) <= {"left", "right"} and len(self.sides) > 0, f"bad sides {self.sides}")
+
+
+@message("action_chunk", version=1)
+class ActionChunk:
+    """A chunk the policy predicted, as absolute targets: ``actions`` (k, 2, 13) per step and
+    side, palm pose (xyz + quaternion xyzw, world) + six finger targets (rad)."""
+
+    seq: int
+    stamp: float
+    method: str
+    actions: np.ndarray
+
+    def __post_init__(self):
+        _check_shape("actions", self.actions, (None, 2, 13))

@@ -1,0 +1,203 @@
+"""The policy service: a trained checkpoint closing the loop on the robot.
+
+- ``policy/run`` (JSON ``{"task", "object", "pre_manipulation": {"poses": {side: pose}}``,
+  optional ``"max_duration_s"``, ``"selector"``) runs the closed loop of
+  :mod:`services.policy.runner` and replies with a summary; one run at a time.
+- ``policy/abort`` stops a run (the robot holds);
+- ``policy/chunk`` publishes every predicted chunk (absolute palm + finger targets);
+- health reports the method and whether it starts from T_m or from the initial pose.
+
+Lockstep: each step waits until the robot has executed it and the camera frame of the new
+instant has arrived, so a run is reproducible. Realtime: one step per period.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from services.policy.inference import Policy
+from services.policy.runner import RunSettings, current_action, run_closed_loop
+from shared import viz
+from shared.bus import Request
+from shared.config import load_config
+from shared.errors import RequestError
+from shared.geometry import transform_from_pose
+from shared.messages import ActionChunk, ServoTarget
+from shared.observer import Observer
+from shared.robot import description as d
+from shared.robot.kinematics import RobotKinematics
+from shared.service import Service, main_for
+
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "grasp_cup_ofa"
+
+
+@dataclass
+class PolicyServiceConfig:
+    checkpoint: str = str(SHIPPED_CHECKPOINT)
+    device: str = "auto"
+    selector: str = "chunk"
+    n_action_steps: int = 0          # 0: execute whole chunks
+    ensemble_m: float = 0.01
+    max_duration_s: float = 8.0
+    lockstep: str = "auto"           # auto (ask the sim) | on | off
+
+
+class PolicyNode(Service):
+    name = "policy"
+
+    def setup(self) -> None:
+        cfg: PolicyServiceConfig = self.config or load_config("policy", PolicyServiceConfig)
+        self.config = cfg
+        path = Path(cfg.checkpoint)
+        if not path.exists():
+            raise FileNotFoundError(f"no policy checkpoint at {path} (set OFA_POLICY_CHECKPOINT)")
+        self.policy = Policy.load(path, device=cfg.device)
+        self.kinematics = RobotKinematics()
+        self.observer = Observer(self.bus)
+        self.lockstep = self._lockstep_mode()
+        self.busy = threading.Lock()
+        self.stop = threading.Event()
+        self.seq = int(time.time() * 1000) % 1_000_000_000  # distinct from other servo senders
+        self.chunk_pub = self.bus.publisher(self.keys.policy_chunk)
+        self.bus.queryable(self.keys.policy_run, self.on_run, workers=2)
+        self.bus.queryable(self.keys.policy_abort, self.on_abort)
+        viz.init(self.name)
+        self.runs = 0
+
+    def _lockstep_mode(self) -> bool:
+        if self.config.lockstep in ("on", "off"):
+            return self.config.lockstep == "on"
+        try:
+            return self.bus.query(self.keys.sim_scene, timeout=5.0).get("mode") == "lockstep"
+        except Exception:
+            return False  # no sim (real robot): realtime
+
+    def health_details(self) -> dict:
+        return {"method": self.policy.method, "start": self.policy.start, "chunk_size": self.policy.chunk_size,
+                "fps": self.policy.fps, "checkpoint": str(self.config.checkpoint), "lockstep": self.lockstep,
+                "runs": self.runs}
+
+    # ------------------------------------------------------------------ handlers
+    def on_abort(self, _req: Request) -> dict:
+        self.stop.set()
+        return {"ok": True}
+
+    def on_run(self, req: Request) -> dict:
+        if not self.busy.acquire(blocking=False):
+            raise RequestError("a policy run is already in progress", code="busy")
+        try:
+            self.stop.clear()
+            return self._run(req.value)
+        finally:
+            self.busy.release()
+
+    def _run(self, body: dict) -> dict:
+        settings = RunSettings(selector=body.get("selector", self.config.selector),
+                               n_action_steps=body.get("n_action_steps", self.config.n_action_steps) or None,
+                               ensemble_m=self.config.ensemble_m,
+                               max_duration_s=float(body.get("max_duration_s", self.config.max_duration_s)))
+        _, state = self.observer.latest()
+        pre_manipulation = self._pre_manipulation(body, state)
+        if self.lockstep:
+            self._align_to_camera(state)
+        sides = list(self.policy.observation_config.sides)
+        dt = 1.0 / self.policy.fps
+        t_start = time.monotonic()
+
+        def observe():
+            if self.lockstep:
+                return self.observer.at(self.observer.latest_state.stamp)
+            return self.observer.latest()
+
+        def send(action: np.ndarray, step: int):
+            self.seq += 1
+            msg = ServoTarget(self.seq, self.observer.latest_state.stamp, dt, "palm", sides,
+                              action[None, :, :7].copy(), action[None, :, 7:].copy())
+            self.bus.put(self.keys.robot_servo, msg)
+            if self.lockstep:
+                self.observer.wait_servo_done(self.seq)
+            else:
+                time.sleep(max(0.0, t_start + (step + 1) * dt - time.monotonic()))
+            self._log_action(action)
+
+        result = run_closed_loop(self.policy, pre_manipulation, observe, send, self.kinematics, settings,
+                                 self.stop, on_chunk=self._publish_chunk, on_crop=self._log_crop)
+        self.runs += 1
+        if result.error:
+            self.bus.query(self.keys.robot_hold, {}, timeout=5.0)
+            self.record_error(result.error)
+            raise RequestError(f"policy run stopped: {result.error}", code="policy_failed", **result.to_json())
+        if result.stopped == "aborted":
+            self.bus.query(self.keys.robot_hold, {}, timeout=5.0)
+        return {**result.to_json(), "method": self.policy.method, "duration_s": round(time.monotonic() - t_start, 3)}
+
+    def _align_to_camera(self, state) -> None:
+        """Lockstep: hold still until the next camera tick, so that every step of the run
+        observes a frame rendered at that very instant (as in the recorded demonstrations)."""
+        scene = self.bus.query(self.keys.sim_scene, timeout=5.0)
+        period = round(scene["physics_hz"] / scene["camera_hz"])
+        wait_ticks = (-state.tick) % period
+        if wait_ticks == 0:
+            return
+        self.seq += 1
+        now = current_action(state)
+        msg = ServoTarget(self.seq, state.stamp, wait_ticks / scene["physics_hz"], "palm", list(d.SIDES),
+                          now[None, :, :7].copy(), now[None, :, 7:].copy())
+        self.bus.put(self.keys.robot_servo, msg)
+        self.observer.wait_servo_done(self.seq)
+
+    def _pre_manipulation(self, body: dict, state) -> np.ndarray:
+        """(2, 7) T_m per side from the request; sides it does not name keep their palm pose."""
+        rows = np.array(state.palm_poses, dtype=np.float64)
+        if self.policy.start == "initial":
+            return rows  # ACT: no pre-manipulation pose; its frame is the start of the run
+        poses = (body.get("pre_manipulation") or {}).get("poses")
+        if not isinstance(poses, dict):
+            raise RequestError('policy/run needs "pre_manipulation": {"poses": {side: {"position", "quaternion_xyzw"}}}')
+        for side, pose in poses.items():
+            if side not in d.SIDES:
+                raise RequestError(f"unknown side {side!r} in pre_manipulation")
+            try:
+                position = np.asarray(pose["position"], dtype=np.float64).reshape(3)
+                quat = np.asarray(pose["quaternion_xyzw"], dtype=np.float64).reshape(4)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise RequestError(f"bad pre_manipulation pose for {side}: {exc}") from exc
+            if not (np.all(np.isfinite(position)) and np.all(np.isfinite(quat))) or abs(np.linalg.norm(quat) - 1) > 1e-3:
+                raise RequestError(f"pre_manipulation pose for {side} must be finite with a unit quaternion")
+            rows[d.SIDES.index(side)] = np.concatenate([position, quat])
+        missing = [s for s in self.policy.observation_config.sides if s not in poses]
+        if missing:
+            raise RequestError(f"the policy moves {missing} but pre_manipulation has no pose for them")
+        return rows
+
+    # ------------------------------------------------------------------ outputs
+    def _publish_chunk(self, chunk: np.ndarray) -> None:
+        self.chunk_pub.put(ActionChunk(self.seq, self.observer.latest_state.stamp, self.policy.method,
+                                       np.asarray(chunk, dtype=np.float64)))
+        if viz.enabled():
+            t = self.observer.latest_state.stamp
+            paths = [chunk[:, d.SIDES.index(s), :3] for s in self.policy.observation_config.sides]
+            viz.log_data("world/policy/chunk", rr.LineStrips3D(paths, colors=[255, 160, 0]), sim_time=t)
+
+    def _log_crop(self, obs: dict) -> None:
+        if viz.enabled():
+            t = self.observer.latest_state.stamp
+            for i, image in enumerate(obs["images"]):
+                viz.log_data(f"policy/input/{i}", rr.Image(image), sim_time=t)
+
+    def _log_action(self, action: np.ndarray) -> None:
+        if viz.enabled():
+            t = self.observer.latest_state.stamp
+            sides = self.policy.observation_config.sides
+            viz.log_data("world/policy/executed", rr.Points3D([action[d.SIDES.index(s), :3] for s in sides],
+                                                             colors=[0, 200, 255], radii=0.006), sim_time=t)
+
+
+if __name__ == "__main__":
+    main_for(PolicyNode)

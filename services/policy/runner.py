@@ -1,0 +1,96 @@
+"""The closed loop of the live policy (pure core: no Zenoh).
+
+At the policy's rate (the dataset's fps): observe (camera frame + robot state of one instant),
+build the observation with ``shared.observation`` — the same function training used — predict
+an action chunk when the selector needs one (chunk execution or temporal ensembling), turn the
+next relative action back into absolute palm + finger targets with the pre-manipulation pose,
+and send it to the robot as one servo step. The transport (how to observe, how to send, how to
+wait) is injected, so the loop is the same in realtime and in lockstep, and testable alone.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from services.policy.inference import NonFinitePrediction, Policy, make_action_selector
+from shared.observation import action_from_vector, build_observation
+from shared.robot import description as d
+
+
+@dataclass
+class RunSettings:
+    selector: str = "chunk"             # chunk | ensemble
+    n_action_steps: int | None = None   # chunk execution: steps executed per chunk (default: all)
+    ensemble_m: float = 0.01
+    max_duration_s: float = 8.0
+
+
+@dataclass
+class RunResult:
+    steps: int = 0
+    chunks: int = 0
+    stopped: str = ""
+    inference_ms: list = field(default_factory=list)
+    observation_ms: list = field(default_factory=list)
+    error: str | None = None
+
+    def to_json(self) -> dict:
+        med = lambda xs: round(float(np.median(xs)), 2) if xs else None
+        return {"ok": self.error is None, "steps": self.steps, "chunks": self.chunks, "stopped": self.stopped,
+                "inference_ms_median": med(self.inference_ms), "observation_ms_median": med(self.observation_ms),
+                "error": self.error}
+
+
+def current_action(state) -> np.ndarray:
+    """(2, 13) palm pose + finger positions of the robot now (what an unused hand keeps)."""
+    hands = np.stack([np.asarray(state.position)[d.hand_slice(s)] for s in d.SIDES])
+    return np.concatenate([np.asarray(state.palm_poses), hands], axis=1)
+
+
+def run_closed_loop(policy: Policy, pre_manipulation: np.ndarray, observe: Callable, send: Callable,
+                    kinematics, settings: RunSettings, stop: threading.Event,
+                    on_chunk: Callable | None = None, on_crop: Callable | None = None) -> RunResult:
+    """``observe() -> (frame, state)``; ``send(action (2,13), step) -> None`` (returns once the
+    step is executed, or after one period in realtime); ``on_chunk(absolute (k,2,13))``."""
+    cfg = policy.observation_config
+    selector = make_action_selector(settings.selector, policy.chunk_size,
+                                    n_action_steps=settings.n_action_steps, ensemble_m=settings.ensemble_m)
+    result = RunResult()
+    horizon = int(round(settings.max_duration_s * policy.fps))
+    for step in range(horizon):
+        if stop.is_set():
+            result.stopped = "aborted"
+            return result
+        frame, state = observe()
+        now = current_action(state)
+        if selector.needs_chunk():
+            t0 = time.perf_counter()
+            obs = build_observation(cfg, frame.rgb, frame.K, frame.T_world_camera, state.position,
+                                    state.palm_poses, pre_manipulation, kinematics)
+            t1 = time.perf_counter()
+            try:
+                chunk = policy.predict(obs)
+            except NonFinitePrediction as exc:
+                result.stopped, result.error = "nan", str(exc)
+                return result
+            result.observation_ms.append((t1 - t0) * 1e3)
+            result.inference_ms.append((time.perf_counter() - t1) * 1e3)
+            result.chunks += 1
+            selector.add_chunk(chunk)
+            if on_chunk:
+                on_chunk(action_from_vector(cfg, chunk, pre_manipulation, now))
+            if on_crop:
+                on_crop(obs)
+        action = action_from_vector(cfg, selector.next_action(), pre_manipulation, now)
+        if not np.all(np.isfinite(action)):
+            result.stopped, result.error = "nan", "the selected action is not finite"
+            return result
+        send(action, step)
+        result.steps += 1
+    result.stopped = "horizon"
+    return result

@@ -1,0 +1,158 @@
+"""The task state machine on its own: request parsing, stage order, retries, timeouts, abort, and
+a service dying mid-stage. The ports are a scripted stand-in for the runtime (the end-to-end
+tests drive the real one)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from services.supervisor.core import STAGES, StagePolicy, TaskRunner, parse_request
+from shared.errors import OfaError, RequestError
+
+FAST = {name: StagePolicy(2.0, 1, needs) for name, needs in
+        [("LOCATE", ("perception",)), ("POSE", ("perception",)), ("PRE_MANIPULATION", ("planner",)),
+         ("PLAN", ("planner",)), ("MOVE", ("robot",)), ("MANIPULATE", ("policy", "robot")), ("VERIFY", ())]}
+
+
+class Trajectory:
+    duration, time = 1.5, [0.0, 1.5]
+
+
+class ScriptedPorts:
+    def __init__(self):
+        self.services = {"perception", "planner", "robot", "policy"}
+        self.calls, self.failures, self.delays, self.held = [], {}, {}, 0
+        self.on_call = {}
+
+    def _call(self, name, value):
+        self.calls.append(name)
+        if name in self.on_call:
+            self.on_call[name]()
+        time.sleep(self.delays.get(name, 0.0))
+        if self.failures.get(name):
+            self.failures[name] -= 1
+            raise OfaError(f"{name} failed on purpose", code="flaky")
+        return value
+
+    def alive(self):
+        return set(self.services)
+
+    def locate(self, obj):
+        return self._call("locate", {"confidence": 0.9})
+
+    def pose(self, obj, track=False):
+        return self._call("pose", {"position": [0.5, -0.2, 0.75], "quaternion_xyzw": [0, 0, 0, 1], "score": 0.8})
+
+    def pre_manipulation(self, obj, pose, hands):
+        return self._call("pre_manipulation", {"candidates": [{"name": "side", "poses": {}}]})
+
+    def plan(self, goal):
+        return self._call("plan", Trajectory())
+
+    def execute(self, trajectory, timeout_s):
+        return self._call("execute", {"final_error_rad": 0.001})
+
+    def manipulate(self, request, timeout_s):
+        return self._call("manipulate", {"steps": 90, "stopped": "horizon", "success": True})
+
+    def hold(self):
+        self.held += 1
+
+    def abort_policy(self):
+        pass
+
+
+def run(ports, body=None, verify=None):
+    progress = []
+    runner = TaskRunner(ports, parse_request(body or {"task": "grasp_cup"}),
+                        progress=lambda s, d, t: progress.append(s), policies=FAST, verify=verify)
+    return runner, runner.run(), progress
+
+
+@pytest.mark.parametrize("text, task", [
+    ("grasp the cup", "grasp_cup"), ("Pick up the MUG", "take_mug"), ("hold the barcode scanner", "hold_scanner"),
+    ("lift the tray with both hands", "lift_tray"), ("please grasp the hand sanitizer", "grasp_sanitizer"),
+])
+def test_instructions_map_to_tasks(text, task):
+    assert parse_request({"instruction": text}).task.name == task
+
+
+@pytest.mark.parametrize("body, code, match", [
+    ({"instruction": "grasp the vase"}, "unknown_object", "names no known object"),
+    ({"task": "juggle"}, "unknown_task", "unknown task"),
+    ({"instruction": 42}, "bad_request", "needs"),
+    ({}, "bad_request", "needs"),
+    ({"instruction": "x" * 600}, "bad_request", "longer than 500"),
+    ({"task": "grasp_cup", "timeout_s": "soon"}, "bad_request", "timeout_s"),
+    ({"task": "grasp_cup", "timeout_s": -1}, "bad_request", "timeout_s"),
+    ({"task": "grasp_cup", "colour": "red"}, "bad_request", "unknown fields"),
+    (["grasp the cup"], "bad_request", "JSON object"),
+])
+def test_bad_requests_are_rejected_clearly(body, code, match):
+    with pytest.raises(RequestError, match=match) as err:
+        parse_request(body)
+    assert err.value.code == code
+    if code == "unknown_object":
+        assert "cup" in err.value.details["known_objects"] and err.value.details["instructions"]
+
+
+def test_stages_run_in_order_and_success_comes_from_verify():
+    ports = ScriptedPorts()
+    _, result, progress = run(ports)
+    assert [s["name"] for s in result["stages"]] == list(STAGES)
+    assert result["ok"] and result["success"] and result["error"] is None
+    assert ports.calls == ["locate", "pose", "pre_manipulation", "plan", "execute", "manipulate"]
+    assert progress[-1] == "DONE"
+    _, result, _ = run(ScriptedPorts(), verify=lambda *a: {"success": False, "detail": "dropped it"})
+    assert result["ok"] and not result["success"] and "dropped it" in result["error"]
+
+
+def test_a_flaky_stage_is_retried_then_fails_with_the_stage_named():
+    ports = ScriptedPorts()
+    ports.failures["locate"] = 1  # fails once, retried
+    _, result, _ = run(ports)
+    assert result["success"] and result["stages"][0]["attempts"] == 2
+    ports = ScriptedPorts()
+    ports.failures["plan"] = 5  # more than its retries
+    _, result, progress = run(ports)
+    assert not result["ok"] and result["failed_stage"] == "PLAN" and "plan failed on purpose" in result["error"]
+    assert "execute" not in ports.calls and ports.held == 1 and progress[-1] == "FAILED"
+
+
+def test_a_stage_that_hangs_times_out():
+    ports = ScriptedPorts()
+    ports.delays["execute"] = 5.0
+    t0 = time.monotonic()
+    _, result, _ = run(ports)
+    assert result["failed_stage"] == "MOVE" and "no result within 2 s" in result["error"]
+    assert time.monotonic() - t0 < 4.5
+
+
+def test_a_service_dying_mid_stage_fails_at_once_naming_service_and_stage():
+    ports = ScriptedPorts()
+    ports.delays["manipulate"] = 10.0
+    ports.on_call["manipulate"] = lambda: threading.Timer(0.3, lambda: ports.services.discard("policy")).start()
+    t0 = time.monotonic()
+    _, result, _ = run(ports)
+    assert result["failed_stage"] == "MANIPULATE" and "the policy service died during MANIPULATE" in result["error"]
+    assert time.monotonic() - t0 < 2.0 and ports.held == 1
+
+
+def test_missing_service_before_a_stage():
+    ports = ScriptedPorts()
+    ports.services.discard("planner")
+    _, result, _ = run(ports)
+    assert result["failed_stage"] == "PRE_MANIPULATION" and "planner not running" in result["error"]
+
+
+def test_abort_mid_task_holds_the_robot():
+    ports = ScriptedPorts()
+    ports.delays["execute"] = 3.0
+    runner = TaskRunner(ports, parse_request({"task": "grasp_cup"}), policies=FAST)
+    threading.Timer(0.3, runner.abort).start()
+    result = runner.run()
+    assert result.get("aborted") and "aborted during MOVE" in result["error"] and ports.held == 1
+    assert "manipulate" not in ports.calls
