@@ -293,22 +293,23 @@ def reach_cost(side: str, T_palm) -> float:
     out of reach): the wrist centre's distance from the shoulder against the arm's comfortable
     shell, plus how far the fingers point back toward the body (the arm reaches out along the
     fingers; a palm whose fingers point at the shoulder needs the arm folded around it)."""
+    return float(reach_costs(side, np.asarray(T_palm, dtype=np.float64)[None])[0])
+
+
+def reach_costs(side: str, T_palms: np.ndarray) -> np.ndarray:
+    """`reach_cost` of a batch of palm poses (K, 4, 4) → (K,)."""
     shoulder, wrist_in_palm = _arm_geometry()[d.check_side(side)]
-    T_palm = np.asarray(T_palm, dtype=np.float64)
-    wrist = T_palm[:3, :3] @ wrist_in_palm + T_palm[:3, 3]
-    reach = float(np.linalg.norm(wrist - shoulder))
-    cost = 0.0
-    if not _REACH_LIMITS[0] <= reach <= _REACH_LIMITS[1]:
-        cost += UNREACHABLE
+    T = np.asarray(T_palms, dtype=np.float64)
+    wrist = T[:, :3, :3] @ wrist_in_palm + T[:, :3, 3]
+    reach = np.linalg.norm(wrist - shoulder, axis=1)
     low, high = _REACH_COMFORT
-    cost += (max(0.0, low - reach, reach - high) / 0.05) ** 2
-    out = T_palm[:3, 3] - shoulder
-    fingers = T_palm[:3, 0]
-    out_h, fingers_h = out[:2], fingers[:2]
-    if np.linalg.norm(out_h) > 1e-6 and np.linalg.norm(fingers_h) > 1e-6:
-        cos = out_h @ fingers_h / (np.linalg.norm(out_h) * np.linalg.norm(fingers_h))
-        cost += 1.0 - cos          # 0 pointing straight out, 2 pointing back at the shoulder
-    return cost
+    cost = np.where((reach < _REACH_LIMITS[0]) | (reach > _REACH_LIMITS[1]), UNREACHABLE, 0.0)
+    cost = cost + (np.maximum(0.0, np.maximum(low - reach, reach - high)) / 0.05) ** 2
+    out_h = T[:, :2, 3] - shoulder[:2]
+    fingers_h = T[:, :2, 0]
+    norms = np.linalg.norm(out_h, axis=1) * np.linalg.norm(fingers_h, axis=1)
+    cos = np.where(norms > 1e-12, np.einsum("ki,ki->k", out_h, fingers_h) / np.maximum(norms, 1e-12), 1.0)
+    return cost + (1.0 - cos)       # 0 pointing straight out, 2 pointing back at the shoulder
 
 
 # --- candidates ----------------------------------------------------------------------------
@@ -366,21 +367,29 @@ def pre_manipulation_variants(T_object, spec: CandidateSpec, symmetry=None, *,
     T_object = _checked_pose(T_object)
     rotations = (np.eye(3)[None] if symmetry is None else symmetry.rotations(continuous_steps))
     angles = _variant_angles(symmetry, continuous_steps)
-    out, nearness = [], []
-    for k, S in enumerate(rotations):
-        T_sym = T_object.copy()
-        T_sym[:3, :3] = T_object[:3, :3] @ S
-        for turn in spec.turns.angles:
-            T_turn = spec.turns.transform(turn)
-            poses = {side: _eq1(T_sym, T_turn @ off.delta) for side, off in spec.hands.items()}
-            grasps = {side: _eq1(T_sym, T_turn @ off.grasp) for side, off in spec.hands.items()}
-            cost = float(sum(scorer(side, T) for side, T in poses.items()))
-            out.append(PreManipulation(spec.category, spec.name, spec.sides, poses, grasps, k,
-                                       float(angles[k]), cost,
-                                       {side: off.standoff for side, off in spec.hands.items()}, turn))
-            nearness.append(min(angles[k], 2 * np.pi - angles[k]) + abs(turn))
-    order = sorted(range(len(out)), key=lambda i: (round(out[i].cost, 9), nearness[i]))
-    return [out[i] for i in order]
+    turns = spec.turns.angles
+    # Every variant's object frame (K = symmetries × turns): T_o · S_k · Turn_j, then · ΔT.
+    T_sym = np.repeat(T_object[None], len(rotations), axis=0)
+    T_sym[:, :3, :3] = T_object[:3, :3] @ rotations
+    T_var = np.einsum("kij,tjl->ktil", T_sym, np.array([spec.turns.transform(a) for a in turns])).reshape(-1, 4, 4)
+    poses = {side: T_var @ off.delta for side, off in spec.hands.items()}
+    grasps = {side: T_var @ off.grasp for side, off in spec.hands.items()}
+    cost = sum(scorer_batch(scorer, side, P) for side, P in poses.items())
+    k_index = np.repeat(np.arange(len(rotations)), len(turns))
+    t_index = np.tile(np.arange(len(turns)), len(rotations))
+    nearness = np.minimum(angles[k_index], 2 * np.pi - angles[k_index]) + np.abs(np.array(turns)[t_index])
+    order = np.lexsort((nearness, np.round(cost, 9)))
+    standoff = {side: off.standoff for side, off in spec.hands.items()}
+    return [PreManipulation(spec.category, spec.name, spec.sides, {s: poses[s][i] for s in spec.sides},
+                            {s: grasps[s][i] for s in spec.sides}, int(k_index[i]), float(angles[k_index[i]]),
+                            float(cost[i]), dict(standoff), float(turns[t_index[i]])) for i in order]
+
+
+def scorer_batch(scorer: Scorer, side: str, poses: np.ndarray) -> np.ndarray:
+    """A scorer over a batch of palm poses (the default one is vectorised)."""
+    if scorer is reach_cost:
+        return reach_costs(side, poses)
+    return np.array([scorer(side, T) for T in poses], dtype=np.float64)
 
 
 def pre_manipulation_poses(T_object, category: str, symmetry=None, hands: Iterable[str] | None = None, *,

@@ -251,6 +251,7 @@ class StaticField:
 
 
 _FIELDS: dict[tuple, StaticField] = {}
+_ROBOT_PARTS: dict[tuple, dict] = {}     # the robot's share of a checker, per configuration of what stands still
 
 
 def static_field(robot: PlannerRobot, config: PlannerConfig) -> StaticField:
@@ -312,6 +313,38 @@ class CollisionChecker:
         if not self.sides:
             raise ValueError("at least one arm must move")
         self.q_full = np.asarray(q_full, dtype=np.float64).copy()
+        key = self._robot_key(other_arm)
+        part = _ROBOT_PARTS.get(key)
+        if part is None:
+            self._build_robot_part(other_arm)
+            part = {k: v for k, v in self.__dict__.items() if k not in ("robot", "env", "config", "q_full")}
+            if len(_ROBOT_PARTS) > 64:
+                _ROBOT_PARTS.clear()
+            _ROBOT_PARTS[key] = part
+        else:
+            self.__dict__.update(part)
+        # The environment's own boxes (the fixed ones are in the field).
+        self.boxes = list(env.boxes)
+        self._box_soa = _boxes_soa(self.boxes)
+        body_pairs, group_pairs = [], []
+        for a in range(self.body_count):
+            for o in range(len(self.boxes)):
+                body_pairs.append((a, o))
+                group_pairs.append([(i, o) for i in np.flatnonzero(self.moving.body == a)])
+        self._box = _Family(body_pairs, group_pairs)
+
+    def _robot_key(self, other_arm: bool) -> tuple:
+        """What the robot part depends on: the moving arms, their hands, the arm that stands
+        still (where, with which hand), the clearances and margins."""
+        c = self.config
+        moving_hands = tuple(np.round(np.concatenate([self.q_full[d.hand_slice(s)] for s in self.sides]), 4))
+        still = tuple(np.round(np.concatenate([[0.0]] + [np.r_[self.q_full[d.arm_slice(s)], self.q_full[d.hand_slice(s)]]
+                                                         for s in d.SIDES if s not in self.sides]), 4)) if other_arm else ()
+        return (id(self.robot), self.sides, other_arm, moving_hands, still, c.self_clearance, c.body_clearance,
+                c.table_clearance, c.joint_limit_margin)
+
+    def _build_robot_part(self, other_arm: bool) -> None:
+        robot, config = self.robot, self.config
         self.dof = 6 * len(self.sides)
         self.arm_index = np.concatenate([np.r_[d.arm_slice(s)] for s in self.sides])
         self.lower = d.POSITION_LOWER[self.arm_index] + config.joint_limit_margin
@@ -341,8 +374,6 @@ class CollisionChecker:
             self._static_spheres = self.static.centres.transpose(0, 2, 1)         # (ng', 3, G)
         self.field = static_field(robot, config)
         self._check_link_1()
-        self.boxes = list(env.boxes)
-        self._box_soa = _boxes_soa(self.boxes)
         self._build_pairs()
 
     # --- set-up -------------------------------------------------------------------------------
@@ -409,13 +440,6 @@ class CollisionChecker:
                 body_pairs.append((a, b))
                 group_pairs.append([(i, j) for i in groups_of(g, a) for j in groups_of(g, b)])
         self._self = _Family(body_pairs, group_pairs)
-        # Extra boxes of the environment: every pair.
-        body_pairs, group_pairs = [], []
-        for a in range(self.body_count):
-            for o in range(len(self.boxes)):
-                body_pairs.append((a, o))
-                group_pairs.append([(i, o) for i in groups_of(g, a)])
-        self._box = _Family(body_pairs, group_pairs)
         # The arm that stands still: every pair.
         self._static = None
         if self.static is not None:

@@ -115,6 +115,8 @@ class PlanResult:
     sides: tuple[str, ...]
     path: list[np.ndarray]
     summary: dict
+    start: np.ndarray                               # the canonical start configuration
+    env: Environment                                # the collision world it was planned in
     candidate: RankedCandidate | None = None
     palm_path: dict = field(default_factory=dict)   # side → (N, 3) palm positions along the trajectory
 
@@ -148,7 +150,7 @@ class Planner:
         self.kin = RobotKinematics()
         self.catalog = load_catalog()
         self.obstacles: CameraObstacles | None = None
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._obstacles_lock = threading.Lock()
         self._rng = np.random.default_rng(self.config.seed)
         self._object_points: dict[str, np.ndarray] = {}
@@ -156,6 +158,26 @@ class Planner:
         self._env_key = None
         self._env: Environment | None = None
         seed_ompl(self.config.seed)
+
+    def warm_up(self) -> None:
+        """Build what the first plan would otherwise build (the fixed boxes' field, the sphere
+        models, every catalog object's model points, toppra's constraints), ~1-2 s."""
+        with self._lock:
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        q = d.initial_configuration()
+        env = Environment()
+        for sides in (("right",), ("left",), ("left", "right")):
+            CollisionChecker(self.robot, env, sides, q, self.config).check(q[np.concatenate(
+                [np.r_[d.arm_slice(s)] for s in sides])][None])
+        for obj in self.catalog:
+            if obj.role != "fixture":
+                self.object_points(obj.name, np.eye(4))
+        checker = CollisionChecker(self.robot, env, ("right",), q, self.config)
+        a = q[d.arm_slice("right")]
+        parameterize([a, a + 0.05], checker, d.VELOCITY_LIMIT[6:12], d.ACCELERATION_LIMIT[6:12],
+                     self.config.sample_dt, self.config.toppra_gridpoints)
 
     # --- world --------------------------------------------------------------------------------
 
@@ -185,6 +207,10 @@ class Planner:
 
     def environment(self, target_name: str | None = None, T_object=None) -> Environment:
         """The collision environment for a target (cached per obstacles frame and target pose)."""
+        with self._lock:
+            return self._environment(target_name, T_object)
+
+    def _environment(self, target_name, T_object) -> Environment:
         with self._obstacles_lock:
             obstacles = self.obstacles
         if self.config.require_camera and obstacles is None:
@@ -224,6 +250,10 @@ class Planner:
         """Every candidate of the object's category for its hands, judged by collision-free IK:
         reachable ones first, in the data's order of preference (first_only: stop at the
         first reachable one)."""
+        with self._lock:
+            return self._rank_candidates(goal, q_start, env, first_only)
+
+    def _rank_candidates(self, goal: ObjectGoal, q_start, env, first_only) -> list[RankedCandidate]:
         q_start = self._checked_start(q_start)
         env = self.environment(goal.name, goal.T_object) if env is None else env
         symmetry = self.catalog.get(goal.name).symmetry if goal.name else None
@@ -375,12 +405,15 @@ class Planner:
                     if checker.motion_valid(start, solution.q):
                         path = [start, solution.q]
                         break
+        pairs = []
         if path is None and goal_poses is not None and goal_frame == "palm":
-            path = self._approach_path(checker, start, solutions, goal_poses, q_start)
+            path, pairs = self._approach_path(checker, start, solutions, goal_poses, q_start)
             if path is not None:
                 planner_info = {"planner": "approach"}
         if path is None:
-            goals = [s.q for s in solutions]
+            # RRTConnect to the approach waypoints when there are (their last edge is known
+            # free), else to the goal solutions themselves.
+            goals = [pre for pre, _ in pairs] or [s.q for s in solutions]
             for attempt in range(self.config.rrt_attempts):
                 path, planner_info = rrt_connect(checker, start, goals, self.config.rrt_time_limit_s,
                                                  self.config.rrt_range)
@@ -391,11 +424,18 @@ class Planner:
                 raise PlanningError(f"no collision-free path found in {self.config.rrt_attempts} RRTConnect "
                                     f"attempts of {self.config.rrt_time_limit_s} s", code="no_path",
                                     planner=planner_info)
+            if pairs:
+                reached = int(np.argmin([np.linalg.norm(path[-1] - pre) for pre, _ in pairs]))
+                path = path[:-1] + [pairs[reached][0], pairs[reached][1]]
+                planner_info["via_approach"] = True
         timings["path_ms"] = (time.perf_counter() - t0) * 1e3
         raw_length = path_length(path)
         t0 = time.perf_counter()
         if planner_info["planner"] == "RRTConnect":
-            path = shortcut(path, checker, self.config.shortcut_rounds, self._rng)
+            if planner_info.get("via_approach"):
+                path = shortcut(path[:-1], checker, self.config.shortcut_rounds, self._rng) + [path[-1]]
+            else:
+                path = shortcut(path, checker, self.config.shortcut_rounds, self._rng)
         timings["shortcut_ms"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
         vlim = d.VELOCITY_LIMIT[checker.arm_index] * self.config.velocity_scale
@@ -420,6 +460,7 @@ class Planner:
             "timing": trajectory.method,
             "planning_ms": {k: round(v, 2) for k, v in timings.items()},
             "checks": {"collision_free": True, "resolution_m": self.config.resolution,
+                       "checked": "segment" if len(path) == 2 else "samples",
                        "goal_clearance_m": round(float(min(checker.check(goal_q[None]).margin[0], 1.0)), 4),
                        "within_limits": True, "max_velocity_ratio": round(trajectory.max_velocity_ratio, 4),
                        "max_acceleration_ratio": round(trajectory.max_acceleration_ratio, 4)},
@@ -431,7 +472,7 @@ class Planner:
             summary["pre_manipulation"] = candidate.to_json()
         palm_goal = self.kin.frame_poses(self._full(q_start, sides, goal_q), [d.palm_frame(s) for s in sides])
         summary["palm_goal"] = {s: _pose_json(palm_goal[d.palm_frame(s)]) for s in sides}
-        return PlanResult(trajectory, sides, path, summary, candidate, palm_path)
+        return PlanResult(trajectory, sides, path, summary, q_start, env, candidate, palm_path)
 
     def _shifted_ik(self, checker, q_seed_full, poses: dict, shift: dict):
         """IK of palm poses shifted by `shift` (world vectors), seeded from q_seed_full; the
@@ -452,24 +493,38 @@ class Planner:
         """Paths through waypoints, the way a hand comes to a grasp, before any sampling: via
         an approach waypoint (the palm `approach_back` behind and `approach_up` above the goal
         pose), via a lift waypoint (the start palm `approach_up` higher), or both. Tried for
-        the two best goal solutions; every edge checked."""
+        the two best goal solutions; every edge checked. Returns (path or None, the
+        (waypoint, goal) pairs whose last edge is free: better goals for a sampling planner
+        than the goal itself, which sits in the narrow space by the object and the table)."""
         up = np.array([0.0, 0.0, self.config.approach_up])
         sides = checker.sides
-        start_full = q_start
-        start_poses = self.kin.frame_poses(start_full, [d.palm_frame(s) for s in sides])
-        start_poses = {s: start_poses[d.palm_frame(s)] for s in sides}
-        lift = self._shifted_ik(checker, start_full, start_poses, {s: up for s in sides})
+        lifted = []
+
+        def lift():
+            if not lifted:
+                poses = self.kin.frame_poses(q_start, [d.palm_frame(s) for s in sides])
+                q_lift = self._shifted_ik(checker, q_start, {s: poses[d.palm_frame(s)] for s in sides},
+                                          {s: up for s in sides})
+                lifted.append(q_lift if q_lift is not None and checker.motion_valid(start, q_lift) else None)
+            return lifted[0]
+
+        pairs = []
         for solution in solutions[:2]:
             q_goal_full = self._full(q_start, sides, solution.q)
             shift = {s: -self.config.approach_back * goal_poses[s][:3, 2] + up for s in sides}
             pre = self._shifted_ik(checker, q_goal_full, goal_poses, shift)
-            for via in ([pre], [lift], [lift, pre]):
-                if any(v is None for v in via):
-                    continue
-                path = [start, *via, solution.q]
-                if all(checker.motion_valid(a, b) for a, b in zip(path, path[1:])):
-                    return path
-        return None
+            if pre is None or not checker.motion_valid(pre, solution.q):
+                continue
+            pairs.append((pre, solution.q))
+            if checker.motion_valid(start, pre):
+                return [start, pre, solution.q], pairs
+            if lift() is not None and checker.motion_valid(lift(), pre):
+                return [start, lift(), pre, solution.q], pairs
+        if lift() is not None:
+            for solution in solutions[:2]:
+                if checker.motion_valid(lift(), solution.q):
+                    return [start, lift(), solution.q], pairs
+        return None, pairs
 
     def _full(self, q_start, sides, q_arms) -> np.ndarray:
         q = np.array(q_start, dtype=np.float64)

@@ -122,6 +122,8 @@ def plain_rrt_connect(checker: CollisionChecker, q_start, q_goal, time_limit: fl
 
 # --- shortcutting -----------------------------------------------------------------------
 
+GREEDY_TRIES = 4     # straight-line tries per waypoint in the greedy pass
+
 
 def path_length(path) -> float:
     """Joint-space length (rad, Euclidean per segment)."""
@@ -142,12 +144,17 @@ def shortcut(path: list[np.ndarray], checker: CollisionChecker, rounds: int,
     on the path (not only waypoints). Every new edge is checked; the result is collision-free
     if the input was."""
     path = [np.asarray(p, dtype=np.float64) for p in path]
-    # Greedy: from each kept waypoint, the farthest later waypoint in a straight line.
+    # Greedy: from each kept waypoint, the farthest later waypoint in a straight line (a few
+    # tries per waypoint, farthest first, then the next one is kept as it is).
     out, i = [path[0]], 0
     while i < len(path) - 1:
         j = len(path) - 1
-        while j > i + 1 and not checker.motion_valid(path[i], path[j]):
+        tries = 0
+        while j > i + 1 and tries < GREEDY_TRIES and not checker.motion_valid(path[i], path[j]):
             j -= 1
+            tries += 1
+        if tries == GREEDY_TRIES:
+            j = i + 1
         out.append(path[j])
         i = j
     path = out

@@ -2,8 +2,9 @@
 
 1. **Smoothing.** The shortcut path is a polyline: exact to follow only by stopping at every
    corner. A cubic spline (clamped: zero velocity at both ends) through the waypoints, with
-   extra points along each segment near its ends, rounds the corners a little while staying
-   close to the checked polyline; with more points per segment it hugs the polyline closer.
+   two extra points along each segment near its ends, rounds the corners a little while
+   staying close to the checked polyline. A straight path (two waypoints) stays exactly on its
+   segment.
 2. **Time parameterisation.** toppra (TOPP-RA, piecewise-constant acceleration in the path
    parameter) finds the fastest timing along the spline under the RM65-B joint speed limits
    and the chosen acceleration limits (shared/robot/description.py), scaled by the config.
@@ -11,9 +12,9 @@
    four points per toppra grid interval must be within the limits (toppra gets 99 % and 97 %
    of them: it holds them at its grid points only), and the motion between consecutive
    samples (the chords, which is what the robot service interpolates) must pass the collision
-   checker at its resolution. A spline that fails is retried hugging the polyline closer;
-   the last resort is the polyline itself with a stop at every corner (time-optimal
-   trapezoids per segment), which is exactly the checked path.
+   checker at its resolution (for a straight path the segment itself was checked so). When the
+   rounded corners do not pass, the polyline itself is taken with a stop at every corner
+   (time-optimal trapezoids per segment): exactly the checked path.
 """
 
 from __future__ import annotations
@@ -151,17 +152,24 @@ def stop_at_corners(path: list[np.ndarray], vlim: np.ndarray, alim: np.ndarray, 
                       float(np.max(np.abs(velocity) / vlim)), 1.0)
 
 
+def chord_states(checker: CollisionChecker, positions: np.ndarray) -> np.ndarray:
+    """The states that check the straight motions between consecutive samples at the
+    checker's resolution (the first sample, then each chord's steps up to its end)."""
+    positions = np.asarray(positions, dtype=np.float64)
+    delta = np.abs(np.diff(positions, axis=0))
+    travel = np.max(np.stack([delta[:, 6 * i:6 * i + 6] @ checker.robot.levers[s]
+                              for i, s in enumerate(checker.sides)]), axis=0)
+    steps = np.maximum(1, np.ceil(travel / checker.config.resolution).astype(int))
+    chord = np.repeat(np.arange(len(steps)), steps)
+    within = np.arange(int(steps.sum())) - np.repeat(np.cumsum(steps) - steps, steps) + 1
+    t = (within / steps[chord])[:, None]
+    return np.concatenate([positions[:1], positions[chord] + t * (positions[chord + 1] - positions[chord])])
+
+
 def chords_valid(checker: CollisionChecker, positions: np.ndarray) -> bool:
     """The motion through consecutive samples (straight between them), at the checker's
-    resolution, in one batched check."""
-    states = [positions[:1]]
-    for a, b in zip(positions, positions[1:]):
-        states.append(checker.motion_states(a, b))
-    Q = np.concatenate(states)
-    if not np.all(checker.within_limits(Q)):
-        return False
-    return bool(np.all(np.concatenate([checker.check(chunk).valid
-                                       for chunk in np.array_split(Q, max(1, len(Q) // 256))])))
+    resolution, in batches."""
+    return checker.states_valid(chord_states(checker, positions), chunk=256)
 
 
 def parameterize(path: list[np.ndarray], checker: CollisionChecker, vlim: np.ndarray, alim: np.ndarray,
@@ -171,26 +179,27 @@ def parameterize(path: list[np.ndarray], checker: CollisionChecker, vlim: np.nda
     if len(path) < 2 or all(np.allclose(p, path[0]) for p in path[1:]):
         q = path[0][None]
         return Trajectory(np.zeros(1), q, np.zeros_like(q), "stay", 0.0, 0.0)
-    for inserts, method in ((2, "spline"), (6, "spline-dense")):
-        points = _spline_waypoints(path, inserts)
-        scale = 1.0
-        for _ in range(3):          # shave the limits further if the check between grid points fails
-            trajectory, grid = _toppra(points, vlim * TOPPRA_VELOCITY_SHARE * scale,
-                                       alim * TOPPRA_ACCELERATION_SHARE * scale, gridpoints)
-            if trajectory is None:
-                break
-            times, position, velocity = _sample(trajectory, dt)
-            v_ratio, a_ratio = _ratios(trajectory, vlim, alim, times, velocity, len(grid) - 1)
-            if v_ratio <= 1 + LIMIT_TOLERANCE and a_ratio <= 1 + LIMIT_TOLERANCE:
-                break
-            scale *= 0.98 / max(v_ratio, a_ratio, 1.0)
-            trajectory = None
+    straight = len(path) == 2
+    points = _spline_waypoints(path, 2)
+    scale, trajectory = 1.0, None
+    for _ in range(3):          # shave the limits further if the check between grid points fails
+        trajectory, grid = _toppra(points, vlim * TOPPRA_VELOCITY_SHARE * scale,
+                                   alim * TOPPRA_ACCELERATION_SHARE * scale, gridpoints)
         if trajectory is None:
-            continue
+            break
+        times, position, velocity = _sample(trajectory, dt)
+        v_ratio, a_ratio = _ratios(trajectory, vlim, alim, times, velocity, len(grid) - 1)
+        if v_ratio <= 1 + LIMIT_TOLERANCE and a_ratio <= 1 + LIMIT_TOLERANCE:
+            break
+        scale *= 0.98 / max(v_ratio, a_ratio, 1.0)
+        trajectory = None
+    if trajectory is not None:
         position[0], position[-1] = path[0], path[-1]
         velocity[0], velocity[-1] = 0.0, 0.0
-        if not check or chords_valid(checker, position):
-            return Trajectory(times, position, velocity, method, v_ratio, a_ratio)
+        # A straight path's spline (clamped, two points) stays on the segment that was checked
+        # at the checker's resolution: nothing new to check. Otherwise the rounded corners are.
+        if straight or not check or chords_valid(checker, position):
+            return Trajectory(times, position, velocity, "spline", v_ratio, a_ratio)
     trajectory = stop_at_corners(path, vlim, alim, dt)
     if check and not chords_valid(checker, trajectory.position):
         raise TimingError("the stop-at-corners trajectory left the checked path (a bug)")
