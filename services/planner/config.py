@@ -39,12 +39,13 @@ class PlannerConfig:
     ik_solutions: int = 3               # distinct collision-free solutions when the first has no straight path
     variants_per_candidate: int = 6     # best symmetric variants (by reach score) tried with IK
     good_clearance: float = 0.0         # m: the first variant with this much room at the goal is taken
+    path_variants: int = 3              # valid variants the path search may fall back on
     # --- motion
     approach_back: float = 0.06         # m: the approach waypoint is this far back along -normal …
     approach_up: float = 0.06           # m … and this far up from the goal palm pose (and a lift
                                         #   waypoint this far above the start palm pose)
-    rrt_time_limit_s: float = 1.0       # per attempt
-    rrt_attempts: int = 3               # RRTConnect attempts (each to another goal solution)
+    rrt_time_limit_s: float = 2.5       # per attempt
+    rrt_attempts: int = 2               # RRTConnect attempts (a fresh pair of trees each)
     rrt_range: float = 0.6              # rad, RRTConnect's extension step
     shortcut_rounds: int = 20           # random shortcut attempts after the greedy pass
     joint_limit_margin: float = 0.01    # rad kept clear of joint limits along the path

@@ -13,8 +13,11 @@ A plan, step by step (docs/planner.md has the figures):
    symmetric variants the geometric reach score puts first. Each pose gets collision-free IK
    (ik.py); the first variant with a solution that has `good_clearance` is taken, else the
    variant with the most clearance. Palm or wrist pose goals skip the candidates; joint goals skip IK.
-2. **Path.** The straight joint-space motion to a goal solution when it is free; else OMPL's
-   RRTConnect to all goal solutions (motion.py), then shortcutting.
+2. **Path.** The cheapest that works, checked edge by edge: the straight joint-space motion to
+   a goal solution; via an approach waypoint (back and above the goal) and/or a lift waypoint
+   (above the start); a Cartesian arc of the palm to the approach waypoint (IK waypoints);
+   and for each of a few valid variants of the candidate in turn. Only then OMPL's
+   RRTConnect (motion.py) to the approach waypoints, then shortcutting.
 3. **Trajectory.** Spline smoothing and toppra time parameterisation, then every sample and the
    motion between samples checked against the limits and the collision world (timing.py).
    Two-arm goals (the tray) plan in the 12-D space of both arms: one path, one timing, so both
@@ -47,6 +50,15 @@ from shared.robot import description as d
 from shared.robot.kinematics import IKOptions, RobotKinematics
 
 OBJECT_POINT_SPACING = 0.005   # m between the target model's surface points
+CARTESIAN_STEP = 0.06          # m of palm motion between the waypoints of a Cartesian path
+CARTESIAN_BUMPS = (0.06, 0.15)  # m the Cartesian path rises at its middle (tried in turn)
+
+
+def _slerp(R0: np.ndarray, R1: np.ndarray, t: float) -> np.ndarray:
+    """Rotation a fraction t of the way from R0 to R1 (geodesic)."""
+    from shared.geometry import axis_angle_to_matrix, matrix_to_axis_angle
+
+    return R0 @ axis_angle_to_matrix(t * matrix_to_axis_angle(R0.T @ R1))
 
 
 class PlanningError(OfaError):
@@ -97,6 +109,7 @@ class RankedCandidate:
     clearance: float = float("nan")    # m at the best goal solution
     solutions: list[GoalSolution] = field(default_factory=list)
     variants_tried: int = 0
+    alternatives: list["RankedCandidate"] = field(default_factory=list)   # further valid variants
 
     def to_json(self) -> dict:
         out = self.pose.to_json()
@@ -107,6 +120,33 @@ class RankedCandidate:
         else:
             out.update(reason=self.reason, code=self.code)
         return out
+
+
+@dataclass
+class _Alternative:
+    """One way to reach the goal: its goal solutions, the poses they reach (None for joint
+    goals) in which frame, the candidate they come from, and approach (waypoint, goal) pairs."""
+
+    sides: tuple[str, ...]
+    solutions: list[GoalSolution]
+    poses: dict | None
+    frame: str
+    candidate: "RankedCandidate | None"
+    pairs: list = field(default_factory=list)
+
+
+class _Alternatives:
+    """The known alternatives, and a way to find more (once) when the known ones fail."""
+
+    def __init__(self, known: list[_Alternative], more=None):
+        self.known, self._more = known, more
+
+    def each(self):
+        yield from list(self.known)
+        if self._more is not None:
+            extra, self._more = self._more(), None
+            self.known += extra
+            yield from extra
 
 
 @dataclass
@@ -253,7 +293,7 @@ class Planner:
         with self._lock:
             return self._rank_candidates(goal, q_start, env, first_only)
 
-    def _rank_candidates(self, goal: ObjectGoal, q_start, env, first_only) -> list[RankedCandidate]:
+    def _rank_candidates(self, goal: ObjectGoal, q_start, env, first_only, keep: int = 1) -> list[RankedCandidate]:
         q_start = self._checked_start(q_start)
         env = self.environment(goal.name, goal.T_object) if env is None else env
         symmetry = self.catalog.get(goal.name).symmetry if goal.name else None
@@ -266,31 +306,36 @@ class Planner:
                                     f"{'+'.join(hands)}", code="bad_request")
         ranked = []
         for spec in specs:
-            ranked.append(self._judge(spec, goal.T_object, symmetry, q_start, env))
+            ranked.append(self._judge(spec, goal.T_object, symmetry, q_start, env, keep))
             if first_only and ranked[-1].reachable:
                 break
         return sorted(ranked, key=lambda c: not c.reachable)
 
-    def _judge(self, spec: pm.CandidateSpec, T_object, symmetry, q_start, env) -> RankedCandidate:
+    def _judge(self, spec: pm.CandidateSpec, T_object, symmetry, q_start, env, keep: int = 1) -> RankedCandidate:
+        """The candidate's variants in reach-score order through collision-free IK: the first
+        with `good_clearance` (else the one with the most), plus up to keep - 1 further valid
+        variants as alternatives (for the path search)."""
         variants = pm.pre_manipulation_variants(T_object, spec, symmetry)
         within = [v for v in variants if v.reachable][:self.config.variants_per_candidate]
         if not within:
             return RankedCandidate(variants[0], False, "out of the arm's reach: the wrist centre would be outside "
                                    "the RM65-B's shell around the shoulder for every variant", "out_of_reach")
-        best, failures, tried = None, [], 0
+        valid, failures, tried = [], [], 0
         for variant in within:
             tried += 1
             solutions, report = self._solve_poses(variant.poses, q_start, env, "palm", wanted=1)
             if not solutions:
                 failures.append(report)
                 continue
-            judged = RankedCandidate(variant, True, clearance=solutions[0].clearance, solutions=solutions)
-            if best is None or judged.clearance > best.clearance:
-                best = judged
-            if judged.clearance >= self.config.good_clearance:
+            valid.append(RankedCandidate(variant, True, clearance=solutions[0].clearance, solutions=solutions))
+            good = [c for c in valid if c.clearance >= self.config.good_clearance]
+            if good and len(valid) >= keep:
                 break
-        if best is not None:
+        if valid:
+            good = [c for c in valid if c.clearance >= self.config.good_clearance]
+            best = good[0] if good else max(valid, key=lambda c: c.clearance)
             best.variants_tried = tried
+            best.alternatives = [c for c in valid if c is not best][:keep - 1]
             return best
         code = _dominant(failures)
         return RankedCandidate(within[0], False, f"none of {len(within)} variants is reachable: "
@@ -333,6 +378,97 @@ class Planner:
 
     # --- planning ---------------------------------------------------------------------------------
 
+    def _goal_alternatives(self, goal, q_start, env) -> list["_Alternative"]:
+        """The goal as a list of alternatives, best first: for an object, the first reachable
+        candidate's valid variants (up to `path_variants`); for poses or joints, one."""
+        if isinstance(goal, ObjectGoal):
+            ranked = self._rank_candidates(goal, q_start, env, True)
+            reachable = [c for c in ranked if c.reachable]
+            if not reachable:
+                raise _unreachable(ranked)
+            best = reachable[0]
+            spec = next(sp for sp in pm.candidate_specs(goal.category, best.pose.sides) if sp.name == best.pose.name)
+            symmetry = self.catalog.get(goal.name).symmetry if goal.name else None
+
+            def more():
+                """Further valid variants of the same candidate, when the first has no cheap path."""
+                again = self._judge(spec, goal.T_object, symmetry, q_start, env, keep=self.config.path_variants)
+                others = [c for c in [again, *again.alternatives]
+                          if c.reachable and not (c.pose.variant == best.pose.variant and c.pose.turn == best.pose.turn)]
+                return [_Alternative(best.pose.sides, list(c.solutions), c.pose.poses, "palm", c) for c in others]
+
+            return _Alternatives([_Alternative(best.pose.sides, list(best.solutions), best.pose.poses, "palm", best)],
+                                 more)
+        if isinstance(goal, PoseGoal):
+            sides = tuple(s for s in d.SIDES if s in goal.poses)
+            solutions, report = self._solve_poses(goal.poses, q_start, env, goal.frame, wanted=1)
+            if not solutions:
+                raise PlanningError(f"the {goal.frame} pose is unreachable: {report.reason()}", code="unreachable",
+                                    reason=report.code, ik=report.to_json())
+            return _Alternatives([_Alternative(sides, solutions, goal.poses, goal.frame, None)])
+        if isinstance(goal, JointGoal):
+            sides = tuple(s for s in d.SIDES if s in goal.joints)
+            q = np.concatenate([np.asarray(goal.joints[s], dtype=np.float64) for s in sides])
+            checker = self.checker(env, sides, q_start)
+            problem = checker.explain(q)
+            if problem:
+                raise PlanningError(f"the joint goal is invalid: {problem}", code="unreachable",
+                                    reason="limits" if problem.startswith("joint limits") else "in_collision")
+            return _Alternatives([_Alternative(sides, [GoalSolution(q, float(min(checker.check(q[None]).margin[0], 1.0)),
+                                                                   0.0)], None, "joints", None)])
+        raise PlanningError(f"unknown goal type {type(goal).__name__}", code="bad_request")
+
+    def _find_path(self, checker, start, alternatives, q_start, env):
+        """The cheapest path that works: a straight motion to a goal solution, more solutions
+        (every IK branch), the approach/lift waypoints, for each alternative in turn; then
+        RRTConnect to the approach waypoints of all alternatives (their last edge is known
+        free) or, without any, to the goal solutions themselves."""
+        for alt in alternatives.each():
+            for solution in alt.solutions:
+                if checker.motion_valid(start, solution.q):
+                    return [start, solution.q], {"planner": "direct"}, alt
+            if alt.poses is not None and len(alt.solutions) < self.config.ik_solutions:
+                more, _ = self._solve_poses(alt.poses, q_start, env, alt.frame)
+                for solution in more:
+                    if all(np.max(np.abs(solution.q - k.q)) > 0.2 for k in alt.solutions):
+                        alt.solutions.append(solution)
+                        if checker.motion_valid(start, solution.q):
+                            return [start, solution.q], {"planner": "direct"}, alt
+            if alt.poses is not None and alt.frame == "palm":
+                path, alt.pairs = self._approach_path(checker, start, alt.solutions, alt.poses, q_start)
+                if path is not None:
+                    return path, {"planner": "approach"}, alt
+                path = self._cartesian_path(checker, start, alt.poses, q_start)
+                if path is not None:
+                    return path, {"planner": "cartesian"}, alt
+        goals, owners = [], []
+        for alt in alternatives.known:
+            for pre, q_goal in alt.pairs:
+                goals.append(pre)
+                owners.append((alt, q_goal))
+        via = bool(goals)
+        if not via:
+            for alt in alternatives.known:
+                for solution in alt.solutions:
+                    goals.append(solution.q)
+                    owners.append((alt, None))
+        info = {}
+        for attempt in range(self.config.rrt_attempts):
+            path, info = rrt_connect(checker, start, goals, self.config.rrt_time_limit_s, self.config.rrt_range)
+            info["attempts"] = attempt + 1
+            if path is not None:
+                break
+        else:
+            raise PlanningError(f"no collision-free path found in {self.config.rrt_attempts} RRTConnect "
+                                f"attempts of {self.config.rrt_time_limit_s} s (last: {info.get('status')}, "
+                                f"{info.get('edges_checked')} edges checked)", code="no_path", planner=info)
+        reached = int(np.argmin([np.linalg.norm(path[-1] - g) for g in goals]))
+        alt, q_goal = owners[reached]
+        if via:
+            path = path[:-1] + [goals[reached], q_goal]
+            info["via_approach"] = True
+        return path, info, alt
+
     def _checked_start(self, q_start) -> np.ndarray:
         q = np.asarray(q_start, dtype=np.float64)
         if q.shape != (d.CANONICAL_DOF,) or not np.all(np.isfinite(q)):
@@ -350,84 +486,20 @@ class Planner:
         started = time.perf_counter()
         timings: dict[str, float] = {}
         q_start = self._checked_start(q_start)
-        candidate, target_name, T_object = None, None, None
-        goal_poses, goal_frame = None, "palm"
-        if isinstance(goal, ObjectGoal):
-            target_name, T_object = goal.name, goal.T_object
+        target_name, T_object = (goal.name, goal.T_object) if isinstance(goal, ObjectGoal) else (None, None)
         env = self.environment(target_name, T_object)
         t0 = time.perf_counter()
-        if isinstance(goal, ObjectGoal):
-            ranked = self.rank_candidates(goal, q_start, env, first_only=True)
-            reachable = [c for c in ranked if c.reachable]
-            if not reachable:
-                raise _unreachable(ranked)
-            candidate = reachable[0]
-            sides, solutions = candidate.pose.sides, list(candidate.solutions)
-            goal_poses = candidate.pose.poses
-        elif isinstance(goal, PoseGoal):
-            sides = tuple(s for s in d.SIDES if s in goal.poses)
-            solutions, report = self._solve_poses(goal.poses, q_start, env, goal.frame, wanted=1)
-            goal_poses, goal_frame = goal.poses, goal.frame
-            if not solutions:
-                raise PlanningError(f"the {goal.frame} pose is unreachable: {report.reason()}", code="unreachable",
-                                    reason=report.code, ik=report.to_json())
-        elif isinstance(goal, JointGoal):
-            sides = tuple(s for s in d.SIDES if s in goal.joints)
-            q = np.concatenate([np.asarray(goal.joints[s], dtype=np.float64) for s in sides])
-            checker = self.checker(env, sides, q_start)
-            problem = checker.explain(q)
-            if problem:
-                raise PlanningError(f"the joint goal is invalid: {problem}", code="unreachable",
-                                    reason="limits" if problem.startswith("joint limits") else "in_collision")
-            solutions = [GoalSolution(q, float(min(checker.check(q[None]).margin[0], 1.0)), 0.0)]
-        else:
-            raise PlanningError(f"unknown goal type {type(goal).__name__}", code="bad_request")
+        alternatives = self._goal_alternatives(goal, q_start, env)
+        sides = alternatives.known[0].sides
         timings["goal_ms"] = (time.perf_counter() - t0) * 1e3
         checker = self.checker(env, sides, q_start)
         start = q_start[checker.arm_index]
         problem = checker.explain(start)
         if problem:
             raise PlanningError(f"the start configuration is invalid: {problem}", code="start_invalid")
-        # Path: a straight motion when one is free, else RRTConnect to the goal solutions.
         t0 = time.perf_counter()
-        path, planner_info = None, {"planner": "direct"}
-        for solution in solutions:
-            if checker.motion_valid(start, solution.q):
-                path = [start, solution.q]
-                break
-        if path is None and len(solutions) < self.config.ik_solutions and goal_poses is not None:
-            # More goal solutions: one of them may be in plain sight.
-            more, _ = self._solve_poses(goal_poses, q_start, env, goal_frame)
-            known = [s.q for s in solutions]
-            for solution in more:
-                if all(np.max(np.abs(solution.q - k)) > 0.2 for k in known):
-                    solutions.append(solution)
-                    if checker.motion_valid(start, solution.q):
-                        path = [start, solution.q]
-                        break
-        pairs = []
-        if path is None and goal_poses is not None and goal_frame == "palm":
-            path, pairs = self._approach_path(checker, start, solutions, goal_poses, q_start)
-            if path is not None:
-                planner_info = {"planner": "approach"}
-        if path is None:
-            # RRTConnect to the approach waypoints when there are (their last edge is known
-            # free), else to the goal solutions themselves.
-            goals = [pre for pre, _ in pairs] or [s.q for s in solutions]
-            for attempt in range(self.config.rrt_attempts):
-                path, planner_info = rrt_connect(checker, start, goals, self.config.rrt_time_limit_s,
-                                                 self.config.rrt_range)
-                planner_info["attempts"] = attempt + 1
-                if path is not None:
-                    break
-            if path is None:
-                raise PlanningError(f"no collision-free path found in {self.config.rrt_attempts} RRTConnect "
-                                    f"attempts of {self.config.rrt_time_limit_s} s", code="no_path",
-                                    planner=planner_info)
-            if pairs:
-                reached = int(np.argmin([np.linalg.norm(path[-1] - pre) for pre, _ in pairs]))
-                path = path[:-1] + [pairs[reached][0], pairs[reached][1]]
-                planner_info["via_approach"] = True
+        path, planner_info, chosen = self._find_path(checker, start, alternatives, q_start, env)
+        candidate = chosen.candidate
         timings["path_ms"] = (time.perf_counter() - t0) * 1e3
         raw_length = path_length(path)
         t0 = time.perf_counter()
@@ -525,6 +597,47 @@ class Planner:
                 if checker.motion_valid(lift(), solution.q):
                     return [start, lift(), solution.q], pairs
         return None, pairs
+
+    def _cartesian_path(self, checker, start, goal_poses, q_start):
+        """The palm along a straight line (an arc over the table: raised in the middle by
+        `CARTESIAN_BUMPS`) from where it is to the approach waypoint, then in to the goal;
+        joint waypoints by IK seeded from the previous one (the arm keeps its branch). Joint-space
+        straight lines between far configurations sag: this keeps the hand up."""
+        sides = checker.sides
+        starts = self.kin.frame_poses(q_start, [d.palm_frame(s) for s in sides])
+        up = np.array([0.0, 0.0, self.config.approach_up])
+        pre = {s: goal_poses[s].copy() for s in sides}
+        for side in sides:
+            pre[side][:3, 3] += -self.config.approach_back * goal_poses[side][:3, 2] + up
+        distance = max(float(np.linalg.norm(pre[s][:3, 3] - starts[d.palm_frame(s)][:3, 3])) for s in sides)
+        steps = max(3, int(np.ceil(distance / CARTESIAN_STEP)))
+        options = IKOptions(limit_margin=self.config.joint_limit_margin, max_iterations=30)
+        for bump in CARTESIAN_BUMPS:
+            q, path = np.array(q_start, dtype=np.float64), [start]
+            ok = True
+            for k in range(1, steps + 2):
+                for side in sides:
+                    if k <= steps:
+                        T0, T1 = starts[d.palm_frame(side)], pre[side]
+                        t = k / steps
+                        target = np.eye(4)
+                        target[:3, :3] = _slerp(T0[:3, :3], T1[:3, :3], t)
+                        target[:3, 3] = (1 - t) * T0[:3, 3] + t * T1[:3, 3] + np.array([0.0, 0.0, bump * np.sin(np.pi * t)])
+                    else:
+                        target = goal_poses[side]
+                    result = self.kin.solve_ik(side, target, q, d.palm_frame(side), options)
+                    if not result.success:
+                        ok = False
+                        break
+                    q = result.q
+                if not ok:
+                    break
+                path.append(q[checker.arm_index].copy())
+            if not ok:
+                continue
+            if all(checker.motion_valid(a, b) for a, b in zip(path, path[1:])):
+                return shortcut(path, checker, 0, self._rng)
+        return None
 
     def _full(self, q_start, sides, q_arms) -> np.ndarray:
         q = np.array(q_start, dtype=np.float64)
