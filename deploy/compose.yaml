@@ -126,3 +126,60 @@ services:
       timeout: 5s
       retries: 3
       start_period: 60s
+  planner:
+    image: ofa-runtime:latest
+    command:
+    - python
+    - -m
+    - services.planner.node
+    environment:
+      OFA_ZENOH_CONNECT: tcp/router:7447
+      OFA_ZENOH_USER: planner
+      OFA_ZENOH_PASSWORD: planner-dev
+      OFA_ROBOT: ${OFA_ROBOT:-sim0}
+      OFA_RUN_ID: ${OFA_RUN_ID:-compose}
+      OFA_RERUN_URL: rerun+http://viewer:9876/proxy
+    depends_on:
+    - router
+    - viewer
+    - robot
+    restart: on-failure
+    healthcheck:
+      test:
+      - CMD
+      - ofa
+      - health
+      - planner
+      interval: 5s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
+  supervisor:
+    image: ofa-runtime:latest
+    command:
+    - python
+    - -m
+    - services.supervisor.node
+    environment:
+      OFA_ZENOH_CONNECT: tcp/router:7447
+      OFA_ZENOH_USER: supervisor
+      OFA_ZENOH_PASSWORD: supervisor-dev
+      OFA_ROBOT: ${OFA_ROBOT:-sim0}
+      OFA_RUN_ID: ${OFA_RUN_ID:-compose}
+      OFA_RERUN_URL: rerun+http://viewer:9876/proxy
+    depends_on:
+    - router
+    - viewer
+    - perception
+    - planner
+    restart: on-failure
+    healthcheck:
+      test:
+      - CMD
+      - ofa
+      - health
+      - supervisor
+      interval: 5s
+      timeout: 5s
+      retries: 3
+      start_period: 60s

@@ -43,6 +43,9 @@ GRAPH: tuple[ServiceSpec, ...] = (
     ServiceSpec("sim", "service", "services.sim.node", depends_on=("router",)),
     ServiceSpec("robot", "service", "services.robot.node", depends_on=("sim",), commands_robot=True),
     ServiceSpec("perception", "service", "services.perception.node", depends_on=("sim",)),
+    ServiceSpec("planner", "service", "services.planner.node", depends_on=("robot",)),
+    ServiceSpec("supervisor", "service", "services.supervisor.node", depends_on=("perception", "planner"),
+                commands_robot=True),
 )
 
 

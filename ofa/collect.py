@@ -107,7 +107,11 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
             "phase": np.int64(step.phase),
             "object_pose": np.array(truth["position"] + truth["quaternion_xyzw"], dtype=np.float32),
         })
-        t = recorder.wait_servo_done(seq).stamp
+        after = recorder.wait_servo_done(seq)
+        if after.mode in ("holding", "estop"):
+            reason = bus.query(bus.keys.health("robot"), timeout=5.0).get("last_error")
+            raise ValueError(f"the robot refused servo step {seq}: {reason}")
+        t = after.stamp
         truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
         status = detector.update(t, truth["position"], truth["quaternion_xyzw"])
     meta = {"seed": seed, "split": split, "success": bool(status.success), "object": spec.object,

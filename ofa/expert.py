@@ -31,9 +31,12 @@ from shared.objects.catalog import load_catalog
 from shared.objects.scenes import task_spec
 from shared.pre_manipulation import PreManipulation, for_object
 from shared.robot import description as d
+from shared.workcell import TABLE
 
 PROGRAMS_PATH = Path(__file__).parent / "data" / "expert.json"
 FPS = 15
+ARRIVAL_CLEARANCE = 0.05   # m the palm stays above the table on the way to T_m
+ARRIVAL_ATTEMPTS = 6
 
 
 @dataclass(frozen=True)
@@ -183,13 +186,19 @@ class Expert:
             if not result.success:
                 raise ValueError(f"the demonstrator cannot reach T_m with the {side} hand: {result.reason}")
             q_goal[d.arm_slice(side)] = result.q[d.arm_slice(side)]
-        bend = np.zeros_like(q_start)
-        for side in pm.sides:
-            arm = d.arm_slice(side)
-            bend[arm] = self.rng.normal(0.0, self.program.via_bend, d.ARM_DOF) * np.array([1, 1, 1, 0.5, 0.5, 0.5])
         s = _min_jerk(n + 1)[1:]
-        path = q_start + s[:, None] * (q_goal - q_start) + np.sin(np.pi * s)[:, None] * bend
-        return {side: [kinematics.frame_pose(q, d.palm_frame(side)) for q in path] for side in pm.sides}
+        for attempt in range(ARRIVAL_ATTEMPTS):
+            bend = np.zeros_like(q_start)
+            if attempt < ARRIVAL_ATTEMPTS - 1:  # the last try goes straight (in joint space)
+                for side in pm.sides:
+                    arm = d.arm_slice(side)
+                    bend[arm] = self.rng.normal(0.0, self.program.via_bend, d.ARM_DOF) * np.array([1, 1, 1, 0.5, 0.5, 0.5])
+            path = q_start + s[:, None] * (q_goal - q_start) + np.sin(np.pi * s)[:, None] * bend
+            palms = {side: [kinematics.frame_pose(q, d.palm_frame(side)) for q in path] for side in pm.sides}
+            lowest = min(T[2, 3] for poses in palms.values() for T in poses)
+            if lowest >= TABLE.top_z + ARRIVAL_CLEARANCE:
+                return palms
+        raise ValueError(f"every arrival path brings the palm within {ARRIVAL_CLEARANCE * 100:.0f} cm of the table")
 
     def _frames(self, seconds: float) -> int:
         return max(2, int(round(seconds * FPS)))

@@ -27,6 +27,7 @@ from typing import Any, Callable
 import zenoh
 
 from shared import codec
+from shared import messages as _messages  # noqa: F401  registers every schema "auto" may meet
 from shared.errors import BusTimeout, CodecError, NoResponder, OfaError, RemoteError, RequestError
 from shared.keys import Keys, robot_name
 

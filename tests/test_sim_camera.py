@@ -1,5 +1,7 @@
 """The rendered camera agrees with the pinhole model: pixels where K predicts, exact depth."""
 
+import pkgutil
+
 import numpy as np
 import pybullet as p
 import pytest
@@ -20,19 +22,34 @@ def client():
     p.disconnect(c)
 
 
-@pytest.mark.parametrize("size", [(640, 360), (1280, 720), (320, 180)])
-def test_a_known_point_projects_to_the_pixel_the_intrinsics_predict(client, size):
+def egl_client():
+    c = p.connect(p.DIRECT)
+    plugin = pkgutil.get_loader("eglRenderer")
+    if plugin is None or p.loadPlugin(plugin.get_filename(), "_eglRendererPlugin", physicsClientId=c) < 0:
+        p.disconnect(c)
+        pytest.skip("the EGL renderer plugin does not load here")
+    return c
+
+
+# EGL's tessellated sphere makes its silhouette a few tenths of a pixel lopsided at 1280 px:
+# there the check would measure the mesh, not the camera model.
+@pytest.mark.parametrize("renderer, size", [("tiny", (640, 360)), ("tiny", (1280, 720)), ("tiny", (320, 180)),
+                                            ("egl", (640, 360)), ("egl", (320, 180))])
+def test_a_known_point_projects_to_the_pixel_the_intrinsics_predict(size, renderer):
+    client = egl_client() if renderer == "egl" else p.connect(p.DIRECT)
+    engine = p.ER_BULLET_HARDWARE_OPENGL if renderer == "egl" else p.ER_TINY_RENDERER
     w, h = size
     K = camera_intrinsics(w, h)
     for point in ([2.0, 0.0, 1.0], [1.5, -0.5, 0.7], [2.5, 0.9, 1.4]):
         body = p.createMultiBody(0, -1, p.createVisualShape(p.GEOM_SPHERE, radius=0.03, physicsClientId=client),
                                  basePosition=point, physicsClientId=client)
-        _, depth = render(client, K, T_CAM, w, h)
+        _, depth = render(client, K, T_CAM, w, h, renderer=engine)
         p.removeBody(body, physicsClientId=client)
         v, u = np.nonzero(depth > 0)
         (uv,), _ = project(K, T_CAM, np.array([point]))
         # The silhouette of a sphere is centred on its centre's projection (to first order).
-        assert abs(u.mean() - uv[0]) < 0.25 and abs(v.mean() - uv[1]) < 0.25
+        assert abs(u.mean() - uv[0]) < 0.25 and abs(v.mean() - uv[1]) < 0.25, (renderer, u.mean() - uv[0], v.mean() - uv[1])
+    p.disconnect(client)
 
 
 def test_depth_is_metric_camera_axis_depth(client):

@@ -25,15 +25,12 @@ import numpy as np
 import pybullet as p
 from scipy.spatial import cKDTree
 
-from services.sim.camera import render
-from services.sim.scene_loader import camera_lighting, load_scene, object_pose
-from shared.geometry import quat_to_matrix, rotation_angle, transform_from_pose
+from services.sim.world import SimWorld
+from shared.geometry import rotation_angle, transform_from_pose
 from shared.messages import CameraFrame
 from shared.objects.catalog import load_catalog
 from shared.objects.scenes import SPLITS, make_scene, tasks
-from shared.robot.description import HEAD_CAMERA_LEFT, camera_intrinsics, initial_configuration
-from shared.robot.kinematics import RobotKinematics
-from shared.robot.urdf import URDF_PATH
+from shared.robot.description import initial_configuration
 
 SETTLE_STEPS = 60     # 0.25 s at 240 Hz: objects come to rest as they would on a real table
 
@@ -52,29 +49,16 @@ class Capture:
 
 
 class SimRig:
-    """A PyBullet world with the robot at its initial pose and a head camera."""
+    """The sim service's own world (``services.sim.world.SimWorld``: the floor, the robot at its
+    initial pose, the scene, the same renderer), so the benchmark sees what the service sees."""
 
     def __init__(self, width: int = 640, height: int = 360):
-        self.client = p.connect(p.DIRECT)
-        p.setGravity(0, 0, -9.81, physicsClientId=self.client)
-        p.setTimeStep(1 / 240, physicsClientId=self.client)
-        self.width, self.height = width, height
-        self.K = camera_intrinsics(width, height)
+        self.world = SimWorld(camera_size=(width, height))
         self.q = initial_configuration()
-        kin = RobotKinematics()
-        self.T_world_camera = kin.frame_pose(self.q, HEAD_CAMERA_LEFT)
-        self.robot = p.loadURDF(str(URDF_PATH), useFixedBase=True, physicsClientId=self.client)
-        positions = kin.all_joint_positions(self.q)
-        for j in range(p.getNumJoints(self.robot, physicsClientId=self.client)):
-            name = p.getJointInfo(self.robot, j, physicsClientId=self.client)[1].decode()
-            if name in positions:
-                p.resetJointState(self.robot, j, positions[name], physicsClientId=self.client)
-        self.textures: dict = {}
-        self._bodies: dict[str, int] = {}
         self._seq = 0
 
     def close(self):
-        p.disconnect(self.client)
+        self.world.close()
 
     def __enter__(self):
         return self
@@ -82,33 +66,21 @@ class SimRig:
     def __exit__(self, *exc):
         self.close()
 
-    def _clear(self):
-        for body in self._bodies.values():
-            p.removeBody(body, physicsClientId=self.client)
-        self._bodies = {}
-
     def capture(self, task: str, split: str = "in", seed: int = 0, *, without: tuple = (),
                 placement: dict | None = None, settle: int = SETTLE_STEPS) -> Capture:
         """Load the scene (leaving out the objects named in `without`), settle, render."""
-        self._clear()
         scene = make_scene(task, split, seed, placement)
-        bodies = load_scene(self.client, scene, self.textures)
+        self.world.reset(scene, self.q)
         for name in without:
-            p.removeBody(bodies.pop(name), physicsClientId=self.client)
-        # keep the robot out of the physics: it stands still at its initial pose
-        for body in bodies.values():
-            p.setCollisionFilterPair(body, self.robot, -1, -1, 0, physicsClientId=self.client)
-        for _ in range(settle):
-            p.stepSimulation(physicsClientId=self.client)
-        self._bodies = bodies
-        truth = {name: transform_from_pose(*object_pose(self.client, body))
-                 for name, body in bodies.items() if name != "table"}
-        rgb, depth = render(self.client, self.K, self.T_world_camera, self.width, self.height,
-                            lighting=camera_lighting(scene.lighting))
+            p.removeBody(self.world.bodies.pop(name), physicsClientId=self.world.client)
+        self.world.step(settle)
+        truth = {name: transform_from_pose(pose["position"], pose["quaternion_xyzw"])
+                 for name, pose in self.world.object_poses().items()}
+        image = self.world.render_camera("left")
         self._seq += 1
-        frame = CameraFrame(camera="left", seq=self._seq, stamp=self._seq / 15.0, rgb=rgb,
-                            depth=depth, K=self.K.copy(), T_world_camera=self.T_world_camera.copy())
-        return Capture(frame, self.q.copy(), truth, task, split, seed, scene.target.name)
+        frame = CameraFrame(camera="left", seq=self._seq, stamp=self._seq / 15.0, rgb=image.rgb,
+                            depth=image.depth, K=image.K.copy(), T_world_camera=image.T_world_camera.copy())
+        return Capture(frame, self.world.joint_state()[0], truth, task, split, seed, scene.target.name)
 
 
 # --- metrics ------------------------------------------------------------------------------------

@@ -2,8 +2,10 @@
 
 1. Back-project the depth image into world points (the camera pose is known).
 2. Support plane: RANSAC over a subsample with a gravity prior (normal within
-   `max_tilt_deg` of world +z; the highest plane wins a near tie, so the table beats the
-   floor), refined by least squares on its inliers.
+   `max_tilt_deg` of world +z) and a height prior: the best-supported plane within
+   `height_window` of the work cell's table top (shared/workcell.py) — the floor around the
+   table often fills more of the image than the table itself — else the highest of the planes
+   nearly as well supported as the best; refined by least squares on its inliers.
 3. Candidates: points between `min_height` and `max_height` above the plane whose foot lies
    inside the plane's observed extent (its inliers' convex hull), minus the points that lie on
    the robot's own geometry (`RobotMask`, from forward kinematics) when joint positions are
@@ -22,6 +24,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, Delaunay
 
+from shared.workcell import TABLE
+
 
 @dataclass(frozen=True)
 class SegmentationParams:
@@ -30,6 +34,8 @@ class SegmentationParams:
     plane_threshold: float = 0.008  # m, RANSAC inlier distance
     refine_threshold: float = 0.003 # m, least-squares refinement inlier distance
     max_tilt_deg: float = 20.0      # support plane normal vs world +z
+    expected_height: float | None = TABLE.top_z   # m, the support's height if known (None: any)
+    height_window: float = 0.05     # m around expected_height
     min_height: float = 0.006       # m above the plane: lower points belong to the plane
     max_height: float = 0.45        # m above the plane
     voxel: float = 0.01             # m, clustering grid
@@ -135,7 +141,13 @@ def fit_plane(points: np.ndarray, params: SegmentationParams = SegmentationParam
         raise SegmentationError(f"only {len(points)} depth points: cannot find a support plane")
     rng = np.random.default_rng(params.seed)
     sample = points if len(points) <= 4000 else points[rng.choice(len(points), 4000, replace=False)]
-    triples = sample[rng.integers(0, len(sample), (params.ransac_iterations, 3))]
+    # Hypotheses from points at the expected support height when there are enough of them:
+    # with the floor in view, triples drawn from all points rarely land on the table at all.
+    pool = sample
+    if params.expected_height is not None:
+        near_height = sample[np.abs(sample[:, 2] - params.expected_height) < params.height_window]
+        pool = near_height if len(near_height) >= 50 else sample
+    triples = pool[rng.integers(0, len(pool), (params.ransac_iterations, 3))]
     normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
     norms = np.linalg.norm(normals, axis=1)
     ok = norms > 1e-9
@@ -148,10 +160,14 @@ def fit_plane(points: np.ndarray, params: SegmentationParams = SegmentationParam
     offsets = -np.einsum("ij,ij->i", normals, triples[:, 0])
     distance = np.abs(sample @ normals.T + offsets)          # (n, k)
     counts = (distance < params.plane_threshold).sum(axis=0)
-    # the highest of the planes that are nearly as well supported as the best
-    good = counts >= 0.8 * counts.max()
     heights = -offsets / normals[:, 2]
-    best = int(np.flatnonzero(good)[np.argmax(heights[good])])
+    near = (np.zeros(len(counts), dtype=bool) if params.expected_height is None
+            else np.abs(heights - params.expected_height) < params.height_window)
+    if near.any() and counts[near].max() >= 50:
+        best = int(np.flatnonzero(near)[np.argmax(counts[near])])
+    else:  # the highest of the planes that are nearly as well supported as the best
+        good = counts >= 0.8 * counts.max()
+        best = int(np.flatnonzero(good)[np.argmax(heights[good])])
     normal, offset = normals[best], offsets[best]
     for threshold in (params.plane_threshold, params.refine_threshold):
         inliers = points[np.abs(points @ normal + offset) < threshold]

@@ -8,7 +8,9 @@
 - health reports the method and whether it starts from T_m or from the initial pose.
 
 Lockstep: each step waits until the robot has executed it and the camera frame of the new
-instant has arrived, so a run is reproducible. Realtime: one step per period.
+instant has arrived, so a run is reproducible. Realtime: one step per period of robot time
+(the state's stamps), so that a sim running slower than the wall clock still sees the policy
+at its trained rate.
 """
 
 from __future__ import annotations
@@ -121,9 +123,14 @@ class PolicyNode(Service):
                               action[None, :, :7].copy(), action[None, :, 7:].copy())
             self.bus.put(self.keys.robot_servo, msg)
             if self.lockstep:
-                self.observer.wait_servo_done(self.seq)
-            else:
-                time.sleep(max(0.0, t_start + (step + 1) * dt - time.monotonic()))
+                after = self.observer.wait_servo_done(self.seq)
+                if after.mode in ("holding", "estop"):
+                    reason = self.bus.query(self.keys.health("robot"), timeout=5.0).get("last_error")
+                    raise RequestError(f"the robot refused step {step} of the policy: {reason}", code="robot_refused")
+            else:  # pace on the sim's clock, not the wall's: a sim slower than real time stays in step
+                due = msg.stamp + dt
+                self.observer.wait_for(lambda: self.observer.latest_state.stamp >= due - 1e-6,
+                                       f"robot time {due:.3f} s", timeout_s=10.0)
             self._log_action(action)
 
         result = run_closed_loop(self.policy, pre_manipulation, observe, send, self.kinematics, settings,

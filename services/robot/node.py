@@ -186,8 +186,14 @@ class RobotNode(Service):
                 self.controller.start_servo(msg, state.stamp)
             except SafetyError as exc:
                 self.controller.hold(state.position, f"servo rejected: {exc.message}")
+                self.controller.servo_done = msg.seq  # answered (not executed): waiters see "holding"
                 self.record_error(f"servo {msg.seq} rejected: {exc.message}")
-                return
+                rejected = True
+            else:
+                rejected = False
+        if rejected:
+            self.publish_state(self.driver.latest())
+            return
         if self.driver.lockstep:
             with self.motion_lock:
                 self._run_lockstep_servo(msg)

@@ -15,21 +15,26 @@ import pybullet as p
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def projection_matrix(K: np.ndarray, width: int, height: int, near: float, far: float) -> np.ndarray:
-    """OpenGL projection (column-major flat list for PyBullet) of the pinhole ``K``.
+def projection_matrix(K: np.ndarray, width: int, height: int, near: float, far: float,
+                      pixel_corners: bool = False) -> np.ndarray:
+    """OpenGL projection (4x4) of the pinhole ``K``.
 
-    PyBullet's TinyRenderer samples column u at NDC x = 2u/w - 1 and image row v (rows are
-    flipped, counted from the bottom) at NDC y = 1 - (2v + 2)/h: pixel corners, not centres.
-    The principal point terms below put the ray through K's pixel centre (u, v) on that sample,
-    so that the rendered image agrees with ``shared.camera.project`` to a small fraction of a
-    pixel (tests/test_sim_camera.py measures it).
+    OpenGL (the EGL renderer) samples pixel centres: column u at NDC x = (2u + 1)/w - 1 and
+    image row v (rows counted from the bottom) at NDC y = 1 - (2v + 1)/h. PyBullet's
+    TinyRenderer samples pixel corners instead (x = 2u/w - 1, y = 1 - (2v + 2)/h), half a pixel
+    off — ``pixel_corners=True`` compensates. Either way the rendered image agrees with
+    ``shared.camera.project`` to a small fraction of a pixel (tests/test_sim_camera.py).
     """
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     P = np.zeros((4, 4))
     P[0, 0] = 2 * fx / width
     P[1, 1] = 2 * fy / height
-    P[0, 2] = 1 - 2 * cx / width
-    P[1, 2] = (2 * cy + 2) / height - 1
+    if pixel_corners:
+        P[0, 2] = 1 - 2 * cx / width
+        P[1, 2] = (2 * cy + 2) / height - 1
+    else:
+        P[0, 2] = 1 - (2 * cx + 1) / width
+        P[1, 2] = (2 * cy + 1) / height - 1
     P[2, 2] = -(far + near) / (far - near)
     P[2, 3] = -2 * far * near / (far - near)
     P[3, 2] = -1.0
@@ -53,9 +58,12 @@ def depth_from_buffer(buffer: np.ndarray, near: float, far: float) -> np.ndarray
 def render(client: int, K: np.ndarray, T_world_camera: np.ndarray, width: int, height: int, *,
            near: float = 0.05, far: float = 10.0, lighting: dict | None = None,
            renderer: int = p.ER_TINY_RENDERER) -> tuple[np.ndarray, np.ndarray]:
-    """Render (rgb uint8 (h, w, 3), depth float32 metres (h, w)) from the camera."""
+    """Render (rgb uint8 (h, w, 3), depth float32 metres (h, w)) from the camera.
+
+    ``renderer`` must name the renderer that will actually draw: once the EGL plugin is loaded
+    into a client, PyBullet draws every request of that client with it."""
     view = view_matrix(T_world_camera)
-    proj = projection_matrix(K, width, height, near, far)
+    proj = projection_matrix(K, width, height, near, far, pixel_corners=renderer == p.ER_TINY_RENDERER)
     _, _, rgba, depth, _ = p.getCameraImage(
         width, height,
         viewMatrix=view.T.reshape(-1).tolist(),
