@@ -4,9 +4,12 @@ side with plain OMPL RRTConnect on the same problems.
 A problem: a task (the seven of the paper, in turn), a split (`in`, `position`, `background`;
 the background split has 1-3 distractors), a scene seed, and a start configuration (the
 initial pose, or a random collision-free one with the palm(s) over the table: the end of an
-earlier motion). The sim renders the head camera at the start; the planner builds its world
-from that frame (the robot's own points removed with the start joints) and is asked for the
-task object's pre-manipulation pose at its true pose (this measures planning, not perception).
+earlier motion). The sim renders the head camera with the robot at its initial pose (as the
+supervisor observes the scene); the planner builds its world from that frame (the robot's own
+points removed with those joints) and is asked, from the problem's start, for the task
+object's pre-manipulation pose at its true pose (this measures planning, not perception). A
+single frame cannot show what a hand hovering over the table hides under it; observing from
+the initial pose keeps the objects in view.
 
 A problem counts when its target is **reachable**: some candidate has a collision-free IK
 solution, found by a thorough search (every variant, 40 random IK seeds) that is not timed.
@@ -258,10 +261,10 @@ def bench_planner(problems: int = 100, seed: int = 0, verify: bool = True) -> di
     rows = []
     started = time.perf_counter()
     for problem in make_problems(problems, seed, planner):
-        world.reset(problem.scene, problem.start)
+        world.reset(problem.scene)              # observed with the robot at its initial pose
         image = world.render_camera("left")
         t0 = time.perf_counter()
-        planner.update_obstacles(Frame(image.depth, image.K, image.T_world_camera), problem.start)
+        planner.update_obstacles(Frame(image.depth, image.K, image.T_world_camera), d.initial_configuration())
         world_ms = (time.perf_counter() - t0) * 1e3
         thorough.set_obstacles(planner.obstacles)
         row = {"index": problem.index, "task": problem.task, "split": problem.split, "seed": problem.seed,

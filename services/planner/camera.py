@@ -9,9 +9,10 @@ was taken:
    joint positions (forward kinematics), or of the torso, head and arm-base boxes;
 4. drop the table (points at most `table_filter_height` above its top, over its footprint
    grown by as much: top, front edge, leg panels): the table is in the world as a box already;
-5. drop the target object's points (within `object_filter_margin` of its model at its
-   estimated pose): the target is in the world as its full model, not as the half that the
-   camera sees;
+5. drop the target object's voxels (a model point within `object_filter_margin` of the
+   voxel's centre, at its estimated pose): the target is in the world as its full model, not
+   as the half that the camera sees; a pose off by more than that leaves voxels of the target
+   near it, which blocks the hand (a failed plan), never lets it through;
 6. voxelize at `voxel_size`, dropping voxels with fewer than `min_points_per_voxel` points
    (`obstacles_from_frame`; the target is not known yet when a frame arrives, so step 5 and 7
    happen per request, in `environment_for`);
@@ -19,7 +20,8 @@ was taken:
    (`fill_down`), which covers the unseen lower back of what the camera sees from above.
 
 The result is an `Environment` (collision.py) whose voxels the checker avoids by
-`obstacle_clearance`, and (on request) a coal OcTree of the same voxels for exact checks.
+`obstacle_clearance`; `Environment.octree()` gives the same voxels as a coal OcTree for exact
+(coal/pinocchio) queries.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import coal
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -93,13 +96,18 @@ def robot_points_mask(points: np.ndarray, robot: PlannerRobot, q, margin: float)
 
 
 def voxelize(points: np.ndarray, size: float, min_points: int) -> np.ndarray:
-    """Centres (V, 3) of the voxels (a grid aligned with the world origin) holding at least
-    `min_points` points."""
+    """Centres (V, 3) of the occupied voxels: the leaves of a coal OcTree (cells of `size` on
+    a grid aligned with the world origin) built from the cells that hold at least `min_points`
+    points (fewer is speckle)."""
     if not len(points):
         return np.zeros((0, 3))
     keys = np.floor(points / size).astype(np.int64)
     cells, counts = np.unique(keys, axis=0, return_counts=True)
-    return (cells[counts >= min_points] + 0.5) * size
+    kept = (cells[counts >= min_points] + 0.5) * size
+    if not len(kept):
+        return np.zeros((0, 3))
+    boxes = np.asarray(coal.makeOctree(kept, size).toBoxes())
+    return np.ascontiguousarray(boxes[:, :3])
 
 
 def fill_down(voxels: np.ndarray, size: float, floor_z: float) -> np.ndarray:
@@ -167,9 +175,10 @@ def environment_for(obstacles: CameraObstacles | None, config: PlannerConfig,
         voxels = obstacles.voxels
         info = dict(obstacles.info)
         if len(target_points) and len(voxels):
-            # A voxel is the target's when a model point lies within the margin of its cell.
-            reach = config.object_filter_margin + np.sqrt(3.0) / 2 * size
-            dist, _ = cKDTree(target_points).query(voxels, distance_upper_bound=reach)
+            # A voxel is the target's when a model point lies within the margin of its centre
+            # (a seen point of the target is at most the half diagonal, 8.7 mm, from it; a
+            # distractor kept 2 cm from the target by the scene rules stays).
+            dist, _ = cKDTree(target_points).query(voxels, distance_upper_bound=config.object_filter_margin)
             info["target_voxels_removed"] = int(np.isfinite(dist).sum())
             voxels = voxels[~np.isfinite(dist)]
         if config.fill_down:

@@ -62,10 +62,11 @@ def limit_blas_threads(threads: int = 1) -> bool:
 
 
 def table_box() -> Box:
-    """The table top of the work cell as a box (its legs are under it, out of reach)."""
-    centre = np.array([(TABLE.x_min + TABLE.x_max) / 2, (TABLE.y_min + TABLE.y_max) / 2,
-                       TABLE.top_z - TABLE.thickness / 2])
-    half = np.array([(TABLE.x_max - TABLE.x_min) / 2, (TABLE.y_max - TABLE.y_min) / 2, TABLE.thickness / 2])
+    """The table of the work cell as one block from the floor to its top: its top and the leg
+    panels under it (which the camera does not see) and everything between them, which no
+    hand needs."""
+    centre = np.array([(TABLE.x_min + TABLE.x_max) / 2, (TABLE.y_min + TABLE.y_max) / 2, TABLE.top_z / 2])
+    half = np.array([(TABLE.x_max - TABLE.x_min) / 2, (TABLE.y_max - TABLE.y_min) / 2, TABLE.top_z / 2])
     return Box("table", centre, np.eye(3), half)
 
 
@@ -100,6 +101,12 @@ class Environment:
     @cached_property
     def object_tree(self) -> cKDTree | None:
         return cKDTree(self.object_points) if len(self.object_points) else None
+
+    def octree(self):
+        """The voxels as a coal OcTree (for exact coal / pinocchio collision queries), or None."""
+        import coal
+
+        return coal.makeOctree(self.voxels, self.voxel_size) if len(self.voxels) else None
 
 
 @dataclass(frozen=True)

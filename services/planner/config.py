@@ -29,7 +29,7 @@ class PlannerConfig:
     min_points_per_voxel: int = 2       # fewer is speckle
     robot_filter_margin: float = 0.03   # camera points this close to the robot's spheres are the robot
     table_filter_height: float = 0.012  # points this close above the table top are the table
-    object_filter_margin: float = 0.02  # points this close to the target's model are the target
+    object_filter_margin: float = 0.01  # voxels this close to the target's model are the target
     fill_down: bool = True              # a voxel over the table stands on it: fill down to the top
     max_frame_age_s: float = 5.0        # an older camera frame is stale
     require_camera: bool = True         # refuse to plan before the first camera frame
