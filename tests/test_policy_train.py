@@ -204,6 +204,20 @@ def test_an_interrupted_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
             device="cpu", resume=True)
 
 
+def test_a_diverging_run_stops_with_a_clear_error(tmp_path, monkeypatch):
+    data = ChunkData.from_episodes(synthetic_features(1), 8)
+    real_loss = training.training_loss
+
+    def nan_loss(*args, **kwargs):
+        losses = real_loss(*args, **kwargs)
+        return {**losses, "loss": losses["loss"] * float("nan")}
+
+    monkeypatch.setattr(training, "training_loss", nan_loss)
+    with pytest.raises(TrainingError, match="diverged"):
+        fit(tiny_config(steps=3), data, None, tmp_path / "ckpt", fps=15, progress=False, device="cpu")
+    assert not (tmp_path / "ckpt" / "model.safetensors").exists()
+
+
 # ------------------------------------------------------------------ checkpoints
 
 

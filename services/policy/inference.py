@@ -55,10 +55,17 @@ class Policy:
         self.checkpoint.weights = None      # the model holds them now
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "auto", expected_observation=None) -> "Policy":
+    def load(cls, path: str | Path, device: str = "auto", expected_observation=None,
+             threads: int | None = None) -> "Policy":
         """Load ``path`` (a checkpoint directory). With ``expected_observation`` (an
         ObservationConfig or ObservationSettings), a checkpoint trained on another layout
-        raises ``LayoutMismatch`` here rather than producing nonsense at run time."""
+        raises ``LayoutMismatch`` here rather than producing nonsense at run time.
+
+        ``threads`` sets torch's intra-op threads *for the whole process* (None leaves them).
+        Use 1 in a service that shares the CPU with others (the sim, perception): on 2 cores
+        with one other busy process, 2 threads took 93 ms per chunk and 1 thread 9 ms."""
+        if threads is not None:
+            torch.set_num_threads(threads)
         checkpoint = read_checkpoint(path)
         if expected_observation is not None:
             check_observation(checkpoint, expected_observation)

@@ -458,13 +458,17 @@ def _loop(model, optimizer, generator, config, train_data, val_data, out, dev, s
                 group["lr"] = learning_rate(step, cfg)
             rows = torch.randint(len(train_data), (cfg.batch_size,), generator=generator).numpy()
             losses = training_loss(model, train_data.batch(rows), config, dev, generator)
+            values = {k: v.item() for k, v in losses.items()}
+            if not math.isfinite(values["loss"]):
+                raise TrainingError(f"the loss is {values['loss']} at step {step}: training diverged "
+                                    f"(lower train.lr); the last checkpoint in {out} is kept")
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             optimizer.step()
             step += 1
             rng_at_step = None                      # the step is done: nothing to roll back
-            window.append({k: v.item() for k, v in losses.items()})
+            window.append(values)
             bar.update(1)
             if step % cfg.log_every == 0 or step == cfg.steps:
                 history["train"].append(_mean_entry(window, step, optimizer))
@@ -507,7 +511,8 @@ def _postfix(history: dict) -> dict:
 def _without_steps(config: PolicyConfig) -> dict:
     """The config a resumed run must share with the one it continues (steps may grow)."""
     data = config.to_dict()
-    data["train"] = {k: v for k, v in data["train"].items() if k not in ("steps", "val_every", "save_every", "log_every")}
+    free = ("steps", "val_every", "save_every", "log_every")
+    data["train"] = {k: v for k, v in data["train"].items() if k not in free}
     return data
 
 
@@ -516,8 +521,8 @@ def _export(out: Path, model, config: PolicyConfig, fps: float, provenance: dict
     train = history["train"]
     samples = step * config.train.batch_size
     info = {**provenance, "steps": step, "complete": final, "seed": config.train.seed,
-            "device": str(device), "torch": torch.__version__, "git_commit": _git_commit(),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "train_seconds": round(seconds, 1),
+            "device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__,
+            "git_commit": _git_commit(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "train_seconds": round(seconds, 1),
             "samples_per_second": round(samples / seconds, 1) if seconds > 0 else None,
             "final_train": train[-1] if train else None,
             "final_val": history["val"][-1] if history["val"] else None}
@@ -638,6 +643,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--seed", type=int, default=None, help="seed (default 0)")
     parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu, cuda, cuda:1 …")
     parser.add_argument("--batch-size", type=int, default=None)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads (default: all cores; 1 when other processes share them)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="config override, e.g. --set chunk_size=30 --set train.lr=1e-4 (JSON values)")
     parser.add_argument("--cache-dir", default=None, help="feature cache (default <data>/.cache/policy-features)")
@@ -668,6 +675,10 @@ def train_main(args) -> int:
     try:
         config = config_from_args(args)
         out = Path(args.out)
+        if args.threads is not None:
+            if args.threads < 1:
+                raise ValueError("--threads must be at least 1")
+            torch.set_num_threads(args.threads)
         _check_out_dir(out, args.resume, args.force)
     except (ValueError, TrainingError) as exc:
         print(f"ofa train: {exc}", file=sys.stderr)
