@@ -239,8 +239,10 @@ class Perception:
 
     def track(self, frame, name: str, T_last, joints=None, min_score: float = 0.5) -> Detection:
         """Refine the last pose (4x4, world) at camera rate: 6-DoF ICP on the points near it,
-        no plane assumption; falls back to `pose` when the refined score drops below
-        `min_score` (the object moved too far, or is gone)."""
+        no plane assumption. When the object is not near its last pose any more, it is looked
+        for in each hand (a grasped object travels with the palm: the search starts from the
+        last pose carried to the palm), and only then by the full search on the table
+        (`pose`), which fails for an object that is no longer on the table."""
         model = self.model(name)
         t0 = time.perf_counter()
         T_last = np.asarray(T_last, dtype=np.float64)
@@ -249,29 +251,57 @@ class Perception:
 
         points = world_points(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
         valid = depth.reshape(-1) > 0
-        reach = model.diameter / 2 + 0.03
+        view = View(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
+        for T_start in self._track_starts(model, T_last, joints):
+            detection = self._track_from(model, frame, view, points, valid, T_start, joints, min_score, t0)
+            if detection is not None:
+                return detection
+        detection = self.pose(frame, name, joints)
+        detection.timing_ms["track_lost"] = (time.perf_counter() - t0) * 1e3
+        return detection
+
+    def _track_starts(self, model: ObjectModel, T_last: np.ndarray, joints) -> list[np.ndarray]:
+        """The last pose, then the last pose moved to in front of each palm."""
+        starts = [T_last]
+        if joints is None:
+            return starts
+        from shared.robot import description as d
+
+        from shared.robot.kinematics import RobotKinematics
+
+        if getattr(self, "_palm_kinematics", None) is None:
+            self._palm_kinematics = RobotKinematics()  # its own pinocchio Data (the mask has one)
         centre = T_last[:3, :3] @ np.array([0.0, 0.0, model.height / 2]) + T_last[:3, 3]
+        palms = self._palm_kinematics.frame_poses(np.asarray(joints, dtype=np.float64),
+                                                  [d.palm_frame(s) for s in d.SIDES])
+        for palm in palms.values():
+            held = palm[:3, 3] + palm[:3, 2] * (model.radius + 0.01)  # in front of the palm
+            T = T_last.copy()
+            T[:3, 3] += held - centre
+            starts.append(T)
+        return starts
+
+    def _track_from(self, model, frame, view, points, valid, T_start, joints, min_score, t0) -> Detection | None:
+        reach = model.diameter / 2 + 0.03
+        centre = T_start[:3, :3] @ np.array([0.0, 0.0, model.height / 2]) + T_start[:3, 3]
         near = valid & (np.linalg.norm(points - centre, axis=1) < reach)
         if self.robot_mask is not None and joints is not None:
             idx = np.flatnonzero(near)
             near[idx[self.robot_mask.contains(joints, points[idx])]] = False
         # drop the support surface under a resting object: points below its bottom face
         idx = np.flatnonzero(near)
-        local_z = (points[idx] - T_last[:3, 3]) @ T_last[:3, 2]
+        local_z = (points[idx] - T_start[:3, 3]) @ T_start[:3, 2]
         pixels = idx[local_z > self.params.segmentation.min_height]
-        view = View(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
-        if len(pixels) >= self.params.segmentation.min_points:
-            estimate = track(model, view, T_last, points[pixels], pixels, self.params.pose)
-            if estimate.score >= min_score:
-                on_model = self._on_model(model, estimate.T_world_object, points[pixels])
-                mask = pixels[on_model] if on_model.any() else pixels
-                features = {"score": estimate.score, "mode": "track"}
-                return Detection(model.name, estimate.score, mask, frame.depth.shape[1],
-                                 frame.depth.shape[0], estimate, features,
-                                 {"track": (time.perf_counter() - t0) * 1e3})
-        detection = self.pose(frame, name, joints)
-        detection.timing_ms["track_lost"] = (time.perf_counter() - t0) * 1e3
-        return detection
+        if len(pixels) < self.params.segmentation.min_points:
+            return None
+        estimate = track(model, view, T_start, points[pixels], pixels, self.params.pose)
+        if estimate.score < min_score:
+            return None
+        on_model = self._on_model(model, estimate.T_world_object, points[pixels])
+        mask = pixels[on_model] if on_model.any() else pixels
+        features = {"score": estimate.score, "mode": "track"}
+        return Detection(model.name, estimate.score, mask, frame.depth.shape[1], frame.depth.shape[0], estimate,
+                         features, {"track": (time.perf_counter() - t0) * 1e3})
 
     # --- internals ----------------------------------------------------------------------------
 

@@ -31,6 +31,7 @@ from shared.objects.scenes import SPLITS, make_scene, tasks
 from shared.service import Service, main_for
 
 MAX_STEPS_PER_REQUEST = 240 * 120
+REPEAT_IDLE_FRAMES_S = 1.0   # lockstep: re-send the last frames this often while time stands still
 
 
 @dataclass
@@ -71,6 +72,7 @@ class SimNode(Service):
         self.pending_targets = None
         self.resets = 0
         self.frames_published = 0
+        self.last_frames: dict[str, CameraFrame] = {}
         self.wired = threading.Event()   # publishers declared: the world may start publishing
         self.world_thread = threading.Thread(target=self.run_world, name="world", daemon=True)
         self.world_ready = Future()
@@ -122,8 +124,12 @@ class SimNode(Service):
             while not self.wired.is_set() and not self.stop_event.is_set():
                 self._serve_requests(timeout_s=0.05)
             if cfg.mode == "lockstep":
+                last_repeat = time.monotonic()
                 while not self.stop_event.is_set():
                     self._serve_requests(timeout_s=0.1)
+                    if time.monotonic() - last_repeat > REPEAT_IDLE_FRAMES_S:
+                        self.repeat_frames()  # late joiners (a restarted perception) get a frame
+                        last_repeat = time.monotonic()
             else:
                 self._run_realtime()
         finally:
@@ -183,10 +189,17 @@ class SimNode(Service):
         seq = self.world.tick // self.camera_every
         for name, pub in self.camera_pubs.items():
             img = self.world.render_camera(name)
-            pub.put(CameraFrame(name, seq, self.world.time, img.rgb, img.depth, img.K, img.T_world_camera))
+            frame = CameraFrame(name, seq, self.world.time, img.rgb, img.depth, img.K, img.T_world_camera)
+            self.last_frames[name] = frame
+            pub.put(frame)
             self.frames_published += 1
             if seq % self.config.viz_camera_every == 0:
                 self.log_camera(img)
+
+    def repeat_frames(self) -> None:
+        """Publish the last frames again, unchanged (same stamp: nothing new happened)."""
+        for name, frame in self.last_frames.items():
+            self.camera_pubs[name].put(frame)
 
     def log_camera(self, img) -> None:
         if not viz.enabled():

@@ -20,6 +20,7 @@ from shared.errors import OfaError, RequestError
 from shared.objects.catalog import load_catalog
 from shared.objects.scenes import TaskSpec, task_for_instruction, task_spec, tasks
 
+RETRY_PAUSE_S = 0.5
 STAGES = ("LOCATE", "POSE", "PRE_MANIPULATION", "PLAN", "MOVE", "MANIPULATE", "VERIFY")
 
 
@@ -210,6 +211,7 @@ class TaskRunner:
                 last_error = exc
                 if exc.code in ("unknown_object", "bad_request", "unsafe_command", "estopped"):
                     break  # retrying cannot help
+                time.sleep(RETRY_PAUSE_S)  # e.g. a restarted service waiting for its first frame
                 continue
             detail = describe(value) if value is not None else ""
             self.stages.append(StageRecord(name, True, (time.monotonic() - start) * 1e3, detail, attempt))

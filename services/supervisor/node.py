@@ -75,9 +75,10 @@ class BusPorts:
 class PoseSampler:
     """Samples the object's pose from perception in the background (verify's evidence)."""
 
-    def __init__(self, ports: BusPorts, obj: str, period_s: float = 0.25):
+    def __init__(self, ports: BusPorts, obj: str, period_s: float = 0.1):
         self.ports, self.obj, self.period_s = ports, obj, period_s
         self.samples: list[tuple[float, list, list]] = []
+        self.failures: dict[str, int] = {}
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, name="pose-sampler", daemon=True)
 
@@ -94,8 +95,9 @@ class PoseSampler:
         while not self.stop.wait(self.period_s):
             try:
                 pose = self.ports.pose(self.obj, track=True)
-            except OfaError:
-                continue  # e.g. hidden by the hand for a moment
+            except OfaError as exc:  # e.g. hidden by the hand for a moment
+                self.failures[exc.code] = self.failures.get(exc.code, 0) + 1
+                continue
             if pose.get("stamp") not in seen:
                 seen.add(pose.get("stamp"))
                 self.samples.append((float(pose.get("stamp", time.monotonic())), pose["position"], pose["quaternion_xyzw"]))
@@ -162,7 +164,11 @@ class SupervisorNode(Service):
         samples_box = {}
 
         def verify(req, pose, manip, ports):
-            return verify_from_samples(req, pose, samples_box.get("samples", []))
+            verdict = verify_from_samples(req, pose, samples_box.get("samples", []))
+            failures = samples_box.get("failures")
+            if failures:
+                verdict["detail"] += " (perception misses: " + ", ".join(f"{k} x{v}" for k, v in failures.items()) + ")"
+            return verdict
 
         runner = TaskRunner(self.ports, request, progress=self._publish_progress, verify=verify)
         self.runner = runner
@@ -173,6 +179,7 @@ class SupervisorNode(Service):
                 result = original_manipulate(body, timeout_s)
                 time.sleep(0.3)  # one more look after the last step
             samples_box["samples"] = sampler.samples
+            samples_box["failures"] = sampler.failures
             return result
 
         self.ports.manipulate = manipulate_and_sample
