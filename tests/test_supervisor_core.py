@@ -128,7 +128,8 @@ def test_a_stage_that_hangs_times_out():
     t0 = time.monotonic()
     _, result, _ = run(ports)
     assert result["failed_stage"] == "MOVE" and "no result within 2 s" in result["error"]
-    assert time.monotonic() - t0 < 4.5
+    assert result["stages"][-1]["attempts"] == 2
+    assert time.monotonic() - t0 < 9.0  # two 2 s attempts, not two 5 s waits
 
 
 def test_a_service_dying_mid_stage_fails_at_once_naming_service_and_stage():
