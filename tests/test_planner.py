@@ -14,7 +14,6 @@ from ofa.bench.planner import PyBulletVerifier, limit_violations
 from services.planner.analytic_ik import arm_ik
 from services.planner.camera import Frame
 from services.planner.collision import CollisionChecker, Environment, box_distance, table_box
-from services.planner.config import PlannerConfig
 from services.planner.core import JointGoal, ObjectGoal, Planner, PlanningError, PoseGoal
 from services.planner.ik import solve_arm
 from services.planner.robot_model import LINKS

@@ -677,8 +677,12 @@ class CollisionChecker:
 
     def motion_valid(self, qa, qb, include_start: bool = False) -> bool:
         """The straight joint-space motion qa → qb, sampled at `resolution`, keeps every
-        clearance (qa itself is assumed checked unless include_start)."""
-        return self.states_valid(self.motion_states(qa, qb, include_start))
+        clearance (qa itself is assumed checked unless include_start). The end state is
+        checked alone first: a sampling planner's rejected extensions mostly fail there."""
+        Q = self.motion_states(qa, qb, include_start)
+        if len(Q) > 8 and not self.states_valid(Q[-1:]):
+            return False
+        return self.states_valid(Q)
 
     def explain(self, q) -> str:
         """Why one configuration is invalid (or "" when it is valid)."""

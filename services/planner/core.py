@@ -26,7 +26,6 @@ A plan, step by step (docs/planner.md has the figures):
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 import uuid
@@ -459,6 +458,10 @@ class Planner:
             if path is not None:
                 break
         else:
+            if len(checker.sides) == 2:
+                found = self._one_arm_after_the_other(checker, start, goals, owners, via, q_start, env)
+                if found is not None:
+                    return found
             raise PlanningError(f"no collision-free path found in {self.config.rrt_attempts} RRTConnect "
                                 f"attempts of {self.config.rrt_time_limit_s} s (last: {info.get('status')}, "
                                 f"{info.get('edges_checked')} edges checked)", code="no_path", planner=info)
@@ -468,6 +471,36 @@ class Planner:
             path = path[:-1] + [goals[reached], q_goal]
             info["via_approach"] = True
         return path, info, alt
+
+    def _one_arm_after_the_other(self, checker, start, goals, owners, via, q_start, env):
+        """Two arms that RRTConnect could not move together in 12-D: each arm in its own 6-D
+        space to its approach waypoint (the first with the other standing at its start, the
+        second with the first at its waypoint), then both together along the final, straight
+        approach: the transit is one after the other, the arrival at T_m is synchronised."""
+        for reached, goal in enumerate(goals):
+            path = [start]
+            q = np.array(q_start, dtype=np.float64)
+            for i, side in enumerate(checker.sides):
+                one = self.checker(env, (side,), q)
+                part, _ = rrt_connect(one, q[d.arm_slice(side)], [goal[6 * i:6 * i + 6]],
+                                      self.config.rrt_time_limit_s, self.config.rrt_range)
+                if part is None:
+                    break
+                for row in part[1:]:
+                    both = path[-1].copy()
+                    both[6 * i:6 * i + 6] = row
+                    path.append(both)
+                q[d.arm_slice(side)] = part[-1]
+            else:
+                alt, q_goal = owners[reached]
+                if via and not checker.motion_valid(path[-1], q_goal):
+                    continue
+                info = {"planner": "RRTConnect", "one_arm_after_the_other": True}
+                if via:
+                    path.append(q_goal)
+                    info["via_approach"] = True
+                return path, info, alt
+        return None
 
     def _checked_start(self, q_start) -> np.ndarray:
         q = np.asarray(q_start, dtype=np.float64)
@@ -504,10 +537,11 @@ class Planner:
         raw_length = path_length(path)
         t0 = time.perf_counter()
         if planner_info["planner"] == "RRTConnect":
+            rounds = self.config.shortcut_rounds + 2 * len(path)       # longer paths get more
             if planner_info.get("via_approach"):
-                path = shortcut(path[:-1], checker, self.config.shortcut_rounds, self._rng) + [path[-1]]
+                path = shortcut(path[:-1], checker, rounds, self._rng) + [path[-1]]
             else:
-                path = shortcut(path, checker, self.config.shortcut_rounds, self._rng)
+                path = shortcut(path, checker, rounds, self._rng)
         timings["shortcut_ms"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
         vlim = d.VELOCITY_LIMIT[checker.arm_index] * self.config.velocity_scale

@@ -122,7 +122,7 @@ def plain_rrt_connect(checker: CollisionChecker, q_start, q_goal, time_limit: fl
 
 # --- shortcutting -----------------------------------------------------------------------
 
-GREEDY_TRIES = 4     # straight-line tries per waypoint in the greedy pass
+GREEDY_TRIES = 6     # straight-line tries per waypoint in the greedy pass
 
 
 def path_length(path) -> float:
@@ -174,4 +174,13 @@ def shortcut(path: list[np.ndarray], checker: CollisionChecker, rounds: int,
             new = path[:i1 + 1] + [p1, p2] + path[i2 + 1:]
             # Drop points that became collinear duplicates.
             path = [q for k, q in enumerate(new) if k == 0 or np.linalg.norm(q - new[k - 1]) > 1e-9]
-    return path
+    # A last greedy pass over what the random shortcuts made.
+    out, i = [path[0]], 0
+    while i < len(path) - 1:
+        j, tries = len(path) - 1, 0
+        while j > i + 1 and tries < GREEDY_TRIES and not checker.motion_valid(path[i], path[j]):
+            j, tries = j - 1, tries + 1
+        j = i + 1 if tries == GREEDY_TRIES else j
+        out.append(path[j])
+        i = j
+    return out

@@ -13,8 +13,10 @@
    of them: it holds them at its grid points only), and the motion between consecutive
    samples (the chords, which is what the robot service interpolates) must pass the collision
    checker at its resolution (for a straight path the segment itself was checked so). When the
-   rounded corners do not pass, the polyline itself is taken with a stop at every corner
-   (time-optimal trapezoids per segment): exactly the checked path.
+   rounded corners do not pass, a spline with more points per segment (closer to the
+   polyline) is tried; the polyline itself with a stop at every corner (time-optimal
+   trapezoids per segment, exactly the checked path) is taken when it is faster or nothing
+   else passes.
 """
 
 from __future__ import annotations
@@ -180,27 +182,34 @@ def parameterize(path: list[np.ndarray], checker: CollisionChecker, vlim: np.nda
         q = path[0][None]
         return Trajectory(np.zeros(1), q, np.zeros_like(q), "stay", 0.0, 0.0)
     straight = len(path) == 2
-    points = _spline_waypoints(path, 2)
-    scale, trajectory = 1.0, None
-    for _ in range(3):          # shave the limits further if the check between grid points fails
-        trajectory, grid = _toppra(points, vlim * TOPPRA_VELOCITY_SHARE * scale,
-                                   alim * TOPPRA_ACCELERATION_SHARE * scale, gridpoints)
+    found = []
+    for inserts in ((2,) if straight else (2, 6)):
+        points = _spline_waypoints(path, inserts)
+        scale, trajectory = 1.0, None
+        for _ in range(3):          # shave the limits further if the check between grid points fails
+            trajectory, grid = _toppra(points, vlim * TOPPRA_VELOCITY_SHARE * scale,
+                                       alim * TOPPRA_ACCELERATION_SHARE * scale, gridpoints)
+            if trajectory is None:
+                break
+            times, position, velocity = _sample(trajectory, dt)
+            v_ratio, a_ratio = _ratios(trajectory, vlim, alim, times, velocity, len(grid) - 1)
+            if v_ratio <= 1 + LIMIT_TOLERANCE and a_ratio <= 1 + LIMIT_TOLERANCE:
+                break
+            scale *= 0.98 / max(v_ratio, a_ratio, 1.0)
+            trajectory = None
         if trajectory is None:
-            break
-        times, position, velocity = _sample(trajectory, dt)
-        v_ratio, a_ratio = _ratios(trajectory, vlim, alim, times, velocity, len(grid) - 1)
-        if v_ratio <= 1 + LIMIT_TOLERANCE and a_ratio <= 1 + LIMIT_TOLERANCE:
-            break
-        scale *= 0.98 / max(v_ratio, a_ratio, 1.0)
-        trajectory = None
-    if trajectory is not None:
+            continue
         position[0], position[-1] = path[0], path[-1]
         velocity[0], velocity[-1] = 0.0, 0.0
         # A straight path's spline (clamped, two points) stays on the segment that was checked
         # at the checker's resolution: nothing new to check. Otherwise the rounded corners are.
         if straight or not check or chords_valid(checker, position):
-            return Trajectory(times, position, velocity, "spline", v_ratio, a_ratio)
-    trajectory = stop_at_corners(path, vlim, alim, dt)
-    if check and not chords_valid(checker, trajectory.position):
+            found.append(Trajectory(times, position, velocity, "spline" if inserts == 2 else "spline-close",
+                                    v_ratio, a_ratio))
+            break
+    corners = stop_at_corners(path, vlim, alim, dt)
+    if found and found[0].duration <= corners.duration:
+        return found[0]
+    if check and not chords_valid(checker, corners.position):
         raise TimingError("the stop-at-corners trajectory left the checked path (a bug)")
-    return trajectory
+    return corners
