@@ -17,7 +17,7 @@ from services.planner.collision import CollisionChecker, Environment, box_distan
 from services.planner.core import JointGoal, ObjectGoal, Planner, PlanningError, PoseGoal
 from services.planner.ik import solve_arm
 from services.planner.robot_model import LINKS
-from services.planner.timing import parameterize
+from services.planner.timing import parameterize, stop_at_corners
 from services.sim.world import SimWorld
 from shared.geometry import invert_transform, make_transform, rotation_angle, rpy_to_matrix, transform_from_pose
 from shared.objects.catalog import load_catalog
@@ -311,6 +311,21 @@ def test_limits_hold_after_time_parameterisation(planner):
         assert trajectory.max_velocity_ratio <= 1 + 1e-6 and trajectory.max_acceleration_ratio <= 1 + 1e-6
         np.testing.assert_allclose(trajectory.position[0], path[0])
         np.testing.assert_allclose(trajectory.position[-1], path[-1])
+
+
+def test_stopping_at_corners_stays_on_the_checked_segments():
+    rng = np.random.default_rng(7)
+    arm = d.arm_slice("right")
+    vlim, alim = d.VELOCITY_LIMIT[arm], d.ACCELERATION_LIMIT[arm]
+    path = [rng.uniform(-1.0, 1.0, 6) for _ in range(4)]
+    trajectory = stop_at_corners(path, vlim, alim, 0.01)
+    for q in trajectory.position:
+        gaps = []
+        for a, b in zip(path, path[1:]):
+            t = np.clip((q - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+            gaps.append(np.linalg.norm(q - (a + t * (b - a))))
+        assert min(gaps) < 1e-9
+    assert limit_violations(list(d.arm_joint_names("right")), trajectory.time, trajectory.velocity) == []
 
 
 # --- errors -------------------------------------------------------------------------------------

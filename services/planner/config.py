@@ -52,7 +52,7 @@ class PlannerConfig:
     # --- time parameterisation
     velocity_scale: float = 1.0         # of the RM65-B's published joint speeds
     acceleration_scale: float = 1.0     # of the chosen acceleration limits (description.py)
-    toppra_gridpoints: int = 100
+    toppra_gridpoints: int = 60          # (100: 2-3 % shorter trajectories, 1.5 ms more)
     sample_dt: float = 0.01             # s between trajectory samples on the bus
     seed: int = 0                       # random stream of the sampling planner and shortcuts
     # --- visualisation

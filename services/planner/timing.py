@@ -10,9 +10,9 @@
    and the chosen acceleration limits (shared/robot/description.py), scaled by the config.
 3. **Checks.** The trajectory is sampled every `sample_dt`; velocities and accelerations at
    four points per toppra grid interval must be within the limits (toppra gets 99 % and 97 %
-   of them: it holds them at its grid points only), and the motion between consecutive
-   samples (the chords, which is what the robot service interpolates) must pass the collision
-   checker at its resolution (for a straight path the segment itself was checked so). When the
+   of them: it holds them at its grid points only), and the spline itself (on which the
+   samples the robot service interpolates lie) must pass the collision checker at states no
+   more than its resolution apart in robot-point motion (for a straight path the segment itself was checked so). When the
    rounded corners do not pass, a spline with more points per segment (closer to the
    polyline) is tried; the polyline itself with a stop at every corner (time-optimal
    trapezoids per segment, exactly the checked path) is taken when it is faster or nothing
@@ -99,7 +99,10 @@ def _toppra(points: np.ndarray, vlim: np.ndarray, alim: np.ndarray, gridpoints: 
     path = toppra.SplineInterpolator(ss[keep], points[keep], bc_type="clamped")
     grid = np.linspace(0.0, 1.0, max(gridpoints, 10 * (len(points) - 1)) + 1)
     instance = algo.TOPPRA(_constraints(vlim, alim), path, gridpoints=grid, parametrizer="ParametrizeConstAccel")
-    return instance.compute_trajectory(0.0, 0.0), grid
+    trajectory = instance.compute_trajectory(0.0, 0.0)
+    if trajectory is not None:
+        trajectory.geometric_path = path
+    return trajectory, grid
 
 
 def _sample(trajectory, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -168,6 +171,20 @@ def chord_states(checker: CollisionChecker, positions: np.ndarray) -> np.ndarray
     return np.concatenate([positions[:1], positions[chord] + t * (positions[chord + 1] - positions[chord])])
 
 
+def curve_states(checker: CollisionChecker, path, fine: int = 2000) -> np.ndarray:
+    """Configurations along a geometric path (a function of s in [0, 1]) no farther apart
+    than the checker's resolution in robot-point motion (measured on a fine grid of s)."""
+    s = np.linspace(0.0, 1.0, fine + 1)
+    Q = np.asarray(path(s))
+    delta = np.abs(np.diff(Q, axis=0))
+    travel = np.max(np.stack([delta[:, 6 * i:6 * i + 6] @ checker.robot.levers[side]
+                              for i, side in enumerate(checker.sides)]), axis=0)
+    cumulative = np.concatenate([[0.0], np.cumsum(travel)])
+    marks = np.arange(0.0, cumulative[-1], checker.config.resolution * 0.999)
+    index = np.unique(np.concatenate([np.searchsorted(cumulative, marks), [fine]]))
+    return Q[index]
+
+
 def chords_valid(checker: CollisionChecker, positions: np.ndarray) -> bool:
     """The motion through consecutive samples (straight between them), at the checker's
     resolution, in batches."""
@@ -202,14 +219,18 @@ def parameterize(path: list[np.ndarray], checker: CollisionChecker, vlim: np.nda
         position[0], position[-1] = path[0], path[-1]
         velocity[0], velocity[-1] = 0.0, 0.0
         # A straight path's spline (clamped, two points) stays on the segment that was checked
-        # at the checker's resolution: nothing new to check. Otherwise the rounded corners are.
-        if straight or not check or chords_valid(checker, position):
+        # at the checker's resolution: nothing new to check. Otherwise the rounded corners are,
+        # along the curve, every `resolution` of robot-point motion (the 10 ms samples the
+        # robot interpolates lie on it).
+        if straight or not check or checker.states_valid(curve_states(checker, trajectory.geometric_path), chunk=256):
             found.append(Trajectory(times, position, velocity, "spline" if inserts == 2 else "spline-close",
                                     v_ratio, a_ratio))
             break
+    if found and straight:
+        return found[0]             # a straight spline is the segment's own time-optimal motion
     corners = stop_at_corners(path, vlim, alim, dt)
     if found and found[0].duration <= corners.duration:
         return found[0]
-    if check and not chords_valid(checker, corners.position):
-        raise TimingError("the stop-at-corners trajectory left the checked path (a bug)")
+    # Its samples lie on the polyline's segments, each checked at resolution when the path
+    # was made: nothing new to check (its sampling is tested).
     return corners
