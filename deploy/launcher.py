@@ -98,7 +98,17 @@ def free_port() -> int:
 
 
 def rerun_cli() -> str:
-    """The ``rerun`` executable of this environment (it ships with the rerun-sdk wheel)."""
+    """The ``rerun`` binary that ships in the rerun-sdk wheel, called directly: the ``rerun``
+    script on PATH is a Python wrapper that runs it as a child, and signalling the wrapper
+    leaves that child running (an orphan)."""
+    try:
+        import rerun_cli as package
+
+        binary = Path(package.__file__).parent / "rerun"
+        if binary.exists():
+            return str(binary)
+    except ImportError:
+        pass
     candidate = Path(sys.executable).with_name("rerun")
     return str(candidate) if candidate.exists() else "rerun"
 

@@ -149,3 +149,7 @@ def test_rerun_recording_collects_what_every_process_logged(tmp_path):
     path = tmp_path / "rr" / "recording.rrd"
     summary = RrdReader(path).stream().collect().summary()
     assert "/alpha/points" in summary and "/beta/points" in summary
+    # nothing of the viewer or the recorder is left running (the rerun binary, not a wrapper)
+    ports = (str(opts.rerun_port), str(opts.web_port))
+    leftovers = subprocess.run(["pgrep", "-f", f"rerun.*--port {ports[0]}"], capture_output=True, text=True).stdout
+    assert leftovers.strip() == ""
