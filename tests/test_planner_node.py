@@ -82,8 +82,9 @@ def test_the_node_plans_through_the_router(node, bus, capture):
 
     # An explicit palm goal and a joint goal, with a given start.
     palm = info["palm_goal"]
-    again = bus.query(keys.planner_plan, {"palm": palm, "start": list(q)}, timeout=30)
+    again = bus.query(keys.planner_plan, {"palm": palm, "start": list(q), **request}, timeout=30)
     np.testing.assert_allclose(again.position[-1], trajectory.position[-1], atol=2e-3)
+    assert again.info["world"]["target"] == "cup"
     joints = bus.query(keys.planner_plan, {"joints": {"right": info["goal_joints"]}, "start": list(q)}, timeout=30)
     np.testing.assert_allclose(joints.position[-1], info["goal_joints"], atol=1e-9)
 

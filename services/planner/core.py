@@ -84,10 +84,13 @@ class ObjectGoal:
 
 @dataclass(frozen=True)
 class PoseGoal:
-    """Reach explicit palm (or wrist) poses, one per moving arm."""
+    """Reach explicit palm (or wrist) poses, one per moving arm; with the target object (its
+    catalog name and pose), its model replaces its voxels in the world, as for an ObjectGoal."""
 
     poses: dict                        # side → 4x4
     frame: str = "palm"                # "palm" | "wrist"
+    name: str | None = None
+    T_object: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -519,7 +522,8 @@ class Planner:
         started = time.perf_counter()
         timings: dict[str, float] = {}
         q_start = self._checked_start(q_start)
-        target_name, T_object = (goal.name, goal.T_object) if isinstance(goal, ObjectGoal) else (None, None)
+        target_name, T_object = ((goal.name, goal.T_object) if isinstance(goal, (ObjectGoal, PoseGoal))
+                                 and goal.name is not None and goal.T_object is not None else (None, None))
         env = self.environment(target_name, T_object)
         t0 = time.perf_counter()
         alternatives = self._goal_alternatives(goal, q_start, env)
