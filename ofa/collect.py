@@ -2,7 +2,8 @@
 
     ofa collect grasp_cup --episodes 30 --out data/grasp_cup [--seed 0] [--split in]
 
-brings up the sim (lockstep, head-left camera) and the robot service on a private router,
+brings up the sim (lockstep, head-left camera), the robot service and the planner (which
+chooses T_m, exactly as at run time) on a private router,
 then for every attempt: resets the scene (seeded), lets the scripted expert (``ofa.expert``)
 stream servo targets to the robot service exactly as a policy would, and records what the
 runtime publishes — camera frames, robot states, and the servo commands — with a
@@ -30,6 +31,7 @@ from shared.geometry import pose_from_transform, transform_from_pose
 from shared.messages import ServoTarget
 from shared.observer import Observer, ObserverTimeout
 from shared.objects.scenes import task_spec
+from shared.pre_manipulation import PreManipulation
 from shared.robot import description as d
 from shared.robot.kinematics import RobotKinematics
 from shared.success import SuccessDetector
@@ -39,6 +41,7 @@ COLLECT_GRAPH = (
     ServiceSpec("sim", "service", "services.sim.node", depends_on=("router",),
                 env={"OFA_SIM_MODE": "lockstep", "OFA_SIM_CAMERAS": '["left"]'}),
     ServiceSpec("robot", "service", "services.robot.node", depends_on=("sim",)),
+    ServiceSpec("planner", "service", "services.planner.node", depends_on=("robot",)),
 )
 WAIT_S = 30.0
 
@@ -85,7 +88,12 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     recorder.wait_for(lambda: recorder.latest_state is not None and recorder.latest_state.stamp == 0.0,
                       "the robot state after the reset")
     expert = Expert(task, np.random.default_rng([seed, 0xE4]))
-    steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin)
+    # T_m as the planner chooses it at run time (from the true pose here, from perception there)
+    reply = bus.query(bus.keys.planner_pre_manipulation, {"object": spec.object, "task": task, **truth}, timeout=WAIT_S)
+    reachable = [c for c in reply["candidates"] if c.get("reachable")]
+    if not reachable:
+        raise ValueError(f"the planner finds no reachable pre-manipulation pose: {reply['candidates'][0].get('reason')}")
+    steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin, PreManipulation.from_json(reachable[0]))
     start_palms = {s: transform_from_pose(recorder.latest_state.palm_poses[i, :3], recorder.latest_state.palm_poses[i, 3:])
                    for i, s in enumerate(d.SIDES)}
     pre_manipulation = _rows({s: pm.poses.get(s, start_palms[s]) for s in d.SIDES})

@@ -9,7 +9,8 @@ and the object somewhere in the task's collection rectangle. The expert
    servo's local IK to jump between arm configurations) and streamed as the palm poses it
    passes through — then
 2. **manipulates** from T_m: approaches the grasp along the palm normal, closes the hand,
-   lifts and holds (phase 1). This end trajectory is the same program in T_m's frame in every
+   lifts (by ``shared.pre_manipulation.manipulation_lift``, the lift the planner guarantees is
+   reachable from T_m) and holds (phase 1). This end trajectory is the same program in T_m's frame in every
    episode, up to small human-like variation — the consistency OFA exploits.
 
 The per-category programs (finger closure, lift, timings, variation) are data:
@@ -29,7 +30,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from shared.geometry import make_transform, pose_from_transform
 from shared.objects.catalog import load_catalog
 from shared.objects.scenes import task_spec
-from shared.pre_manipulation import PreManipulation, for_object
+from shared.pre_manipulation import PreManipulation, for_object, manipulation_lift
 from shared.robot import description as d
 from shared.workcell import TABLE
 
@@ -50,7 +51,6 @@ class ExpertStep:
 class Program:
     closure: np.ndarray         # (6,) finger targets at the grasp (rad, Inspire order)
     squeeze: float              # m the palm presses past the grasp pose along its normal
-    lift: np.ndarray            # (3,) m, world: mostly up, a little forward (reach near the body is poor)
     arrive_speed: float         # m/s of the palm on the way to T_m
     approach_s: float
     close_s: float
@@ -71,7 +71,6 @@ def load_programs(path: Path = PROGRAMS_PATH) -> dict[str, Program]:
     for category, values in data["categories"].items():
         merged = {**defaults, **values}
         merged["closure"] = np.array(merged["closure"], dtype=np.float64)
-        merged["lift"] = np.array(merged["lift"], dtype=np.float64)
         out[category] = Program(**{k: merged[k] for k in Program.__dataclass_fields__})
     return out
 
@@ -124,7 +123,7 @@ class Expert:
 
         def cost(side: str, T_m: np.ndarray) -> float:
             grasp = _translate(T_m, T_m[:3, 2] * (0.05 + prog.squeeze))
-            poses = (_translate(T_m, np.array([0, 0, prog.descend])), T_m, grasp, _translate(grasp, prog.lift))
+            poses = (_translate(T_m, np.array([0, 0, prog.descend])), T_m, grasp, _translate(grasp, manipulation_lift()))
             worst, q = 0.0, seed
             for T in poses:
                 result = kinematics.solve_ik_multi_seed(side, T, q, frame=d.palm_frame(side), random_seeds=4)
@@ -151,14 +150,14 @@ class Expert:
                           d.POSITION_LOWER[d.hand_slice("right")], d.POSITION_UPPER[d.hand_slice("right")])
         # squeeze: press a little further along the palm normal when the hand closes
         squeezed = {s: _translate(grasps[s], grasps[s][:3, 2] * prog.squeeze) for s in pm.sides}
-        lifted = {s: _translate(squeezed[s], prog.lift) for s in pm.sides}
+        lifted = {s: _translate(squeezed[s], manipulation_lift()) for s in pm.sides}
 
         distance = max(np.linalg.norm(pm.poses[s][:3, 3] - start_palms[s][:3, 3]) for s in pm.sides)
         n_arrive = max(8, int(round(FPS * (0.8 + distance / (prog.arrive_speed * speed)))))
-        above = {s: _translate(pm.poses[s], np.array([0.0, 0.0, prog.descend])) for s in pm.sides}
+        arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed)
         segments = [
-            (0, self._arrival(kinematics, q_start, pm, above, n_arrive), None),
-            (0, {s: _pose_path(above[s], pm.poses[s], self._frames(prog.descend_s / speed)) for s in pm.sides}, None),
+            (0, arrival, None),
+            (0, descent, None),
             (1, {s: _pose_path(pm.poses[s], grasps[s], self._frames(prog.approach_s / speed)) for s in pm.sides}, None),
             (1, {s: _pose_path(grasps[s], squeezed[s], self._frames(prog.close_s / speed)) for s in pm.sides}, closure),
             (1, {s: _pose_path(squeezed[s], lifted[s], self._frames(prog.lift_s / speed)) for s in pm.sides}, closure),
@@ -177,28 +176,45 @@ class Expert:
                 steps.append(ExpertStep(_pose_rows(current), hands.copy(), phase))
         return steps, pm
 
-    def _arrival(self, kinematics, q_start: np.ndarray, pm: PreManipulation, goals: dict, n: int) -> dict[str, list]:
-        """Palm poses along a min-jerk joint-space path to ``goals`` (above T_m), bent through a
-        random via point (the arm's shoulder and elbow swing a little differently each time)."""
+    def _arrival(self, kinematics, q_start: np.ndarray, pm: PreManipulation, n: int, speed: float):
+        """The way to T_m: a min-jerk joint-space path to a pose above T_m, bent through a random
+        via point (the shoulder and elbow swing a little differently each time), then straight
+        down onto T_m. Lower starts of the descent are tried when the higher ones are out of
+        reach or bring the palm too near the table on the way."""
+        prog = self.program
+        problems = []
+        for height in (prog.descend, prog.descend / 2, 0.0):
+            above = {s: _translate(pm.poses[s], np.array([0.0, 0.0, height])) for s in pm.sides}
+            try:
+                path = self._joint_path(kinematics, q_start, pm.sides, above, n)
+            except ValueError as exc:
+                problems.append(f"{height * 100:.0f} cm above T_m: {exc}")
+                continue
+            frames = self._frames(prog.descend_s / speed) if height > 0 else 0
+            descent = {s: _pose_path(above[s], pm.poses[s], frames) if frames else [] for s in pm.sides}
+            return path, descent
+        raise ValueError("the demonstrator cannot reach T_m: " + "; ".join(problems))
+
+    def _joint_path(self, kinematics, q_start: np.ndarray, sides, goals: dict, n: int) -> dict[str, list]:
         q_goal = q_start.copy()
-        for side in pm.sides:
+        for side in sides:
             result = kinematics.solve_ik_multi_seed(side, goals[side], q_goal, frame=d.palm_frame(side))
             if not result.success:
-                raise ValueError(f"the demonstrator cannot reach T_m with the {side} hand: {result.reason}")
+                raise ValueError(f"no IK for the {side} hand ({result.reason})")
             q_goal[d.arm_slice(side)] = result.q[d.arm_slice(side)]
         s = _min_jerk(n + 1)[1:]
         for attempt in range(ARRIVAL_ATTEMPTS):
             bend = np.zeros_like(q_start)
             if attempt < ARRIVAL_ATTEMPTS - 1:  # the last try goes straight (in joint space)
-                for side in pm.sides:
+                for side in sides:
                     arm = d.arm_slice(side)
                     bend[arm] = self.rng.normal(0.0, self.program.via_bend, d.ARM_DOF) * np.array([1, 1, 1, 0.5, 0.5, 0.5])
             path = q_start + s[:, None] * (q_goal - q_start) + np.sin(np.pi * s)[:, None] * bend
-            palms = {side: [kinematics.frame_pose(q, d.palm_frame(side)) for q in path] for side in pm.sides}
+            palms = {side: [kinematics.frame_pose(q, d.palm_frame(side)) for q in path] for side in sides}
             lowest = min(T[2, 3] for poses in palms.values() for T in poses)
             if lowest >= TABLE.top_z + ARRIVAL_CLEARANCE:
                 return palms
-        raise ValueError(f"every arrival path brings the palm within {ARRIVAL_CLEARANCE * 100:.0f} cm of the table")
+        raise ValueError(f"every path brings the palm within {ARRIVAL_CLEARANCE * 100:.0f} cm of the table")
 
     def _frames(self, seconds: float) -> int:
         return max(2, int(round(seconds * FPS)))

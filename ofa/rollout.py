@@ -16,7 +16,9 @@ from ofa.expert import FPS, Expert, ExpertStep
 from services.robot.controller import RobotController
 from services.sim.world import SimWorld
 from shared.geometry import transform_from_pose
-from shared.messages import ServoTarget
+from shared.messages import CameraFrame, ServoTarget
+from shared.objects.catalog import load_catalog
+from shared.pre_manipulation import PreManipulation
 from shared.objects.scenes import make_scene, task_spec
 from shared.robot import description as d
 from shared.robot.kinematics import RobotKinematics
@@ -48,16 +50,35 @@ class LocalRobot:
         self.controller.run_servo(msg, last, self.step)
 
 
+def planner_pre_manipulation(planner, world: SimWorld, task: str, T_object: np.ndarray) -> PreManipulation:
+    """T_m as the planner service would choose it: from this camera view, by collision-free IK."""
+    from services.planner.core import ObjectGoal
+
+    spec = task_spec(task)
+    obj = load_catalog().get(spec.object)
+    image = world.render_camera("left")
+    q = world.joint_state()[0]
+    planner.update_obstacles(CameraFrame("left", 0, world.time, image.rgb, image.depth, image.K, image.T_world_camera), q)
+    ranked = planner.rank_candidates(ObjectGoal(T_object, obj.category, obj.name, tuple(spec.hands)), q)
+    reachable = [c for c in ranked if c.reachable]
+    if not reachable:
+        raise ValueError(f"the planner finds no reachable pre-manipulation pose: {ranked[0].reason}")
+    return reachable[0].pose
+
+
 def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in", placement=None,
-                       on_step=None) -> dict:
-    """Reset, plan and execute one demonstration; returns success and what happened."""
+                       on_step=None, planner=None) -> dict:
+    """Reset, plan and execute one demonstration; returns success and what happened. With a
+    ``planner`` (services.planner.core.Planner), T_m is the planner's choice, as in ``ofa
+    collect`` and at run time."""
     world.reset(make_scene(task, split, seed, placement))
     robot = LocalRobot(world)
     rng = np.random.default_rng([seed, 0xE4])
     expert = Expert(task, rng)
     gt = world.object_poses()[expert.object.name]
     T_object = transform_from_pose(gt["position"], gt["quaternion_xyzw"])
-    steps, pm = expert.plan(T_object, world.joint_state()[0], robot.kinematics)
+    pm = planner_pre_manipulation(planner, world, task, T_object) if planner is not None else None
+    steps, pm = expert.plan(T_object, world.joint_state()[0], robot.kinematics, pm)
     detector = SuccessDetector.for_task(task, gt["position"])
     status = None
     for k, step in enumerate(steps):

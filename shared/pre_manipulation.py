@@ -206,6 +206,23 @@ def _load(path: Path = OFFSETS_PATH) -> dict[str, tuple[CandidateSpec, ...]]:
             for category, spec in data["categories"].items()}
 
 
+@functools.cache
+def manipulation_lift(path: Path = OFFSETS_PATH) -> np.ndarray:
+    """The lift that follows every grasp (world vector, m): part of what "reachable" means."""
+    lift = np.asarray(json.loads(path.read_text())["manipulation_lift"], dtype=np.float64)
+    if lift.shape != (3,) or not np.all(np.isfinite(lift)):
+        raise PreManipulationError(f"{path}: manipulation_lift must be 3 finite numbers")
+    lift.setflags(write=False)
+    return lift
+
+
+def manipulation_poses(T_grasp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The grasp and the lifted grasp: the palm poses the manipulation from T_m passes through."""
+    lifted = np.array(T_grasp, dtype=np.float64)
+    lifted[:3, 3] += manipulation_lift()
+    return np.array(T_grasp, dtype=np.float64), lifted
+
+
 def categories() -> list[str]:
     """Categories that have pre-manipulation offsets."""
     return list(_load())
@@ -347,6 +364,20 @@ class PreManipulation:
                 "grasps": {s: pose(T) for s, T in self.grasps.items()},
                 "variant": self.variant, "symmetry_angle": self.symmetry_angle,
                 "turn": self.turn, "cost": self.cost, "standoff": dict(self.standoff)}
+
+
+    @classmethod
+    def from_json(cls, data: dict) -> "PreManipulation":
+        """The inverse of ``to_json`` (e.g. a candidate in a ``planner/pre_manipulation`` reply)."""
+        from shared.geometry import transform_from_pose
+
+        def matrices(block: dict) -> dict:
+            return {side: transform_from_pose(p["position"], p["quaternion_xyzw"]) for side, p in block.items()}
+
+        sides = tuple(s for s in d.SIDES if s in data["hands"])
+        return cls(data["category"], data["name"], sides, matrices(data["poses"]), matrices(data["grasps"]),
+                   int(data.get("variant", 0)), float(data.get("symmetry_angle", 0.0)), float(data.get("cost", 0.0)),
+                   {s: float(v) for s, v in data.get("standoff", {}).items()}, float(data.get("turn", 0.0)))
 
 
 Scorer = Callable[[str, np.ndarray], float]

@@ -100,6 +100,12 @@ class JointGoal:
     joints: dict                       # side → (6,)
 
 
+def _limit_room(q: np.ndarray, sides) -> float:
+    """The least distance (rad) of the sides' arm joints to their limits."""
+    return float(min(np.min(np.minimum(q[d.arm_slice(s)] - d.POSITION_LOWER[d.arm_slice(s)],
+                                       d.POSITION_UPPER[d.arm_slice(s)] - q[d.arm_slice(s)])) for s in sides))
+
+
 @dataclass
 class RankedCandidate:
     """One pre-manipulation candidate as the planner judged it."""
@@ -112,6 +118,7 @@ class RankedCandidate:
     solutions: list[GoalSolution] = field(default_factory=list)
     variants_tried: int = 0
     alternatives: list["RankedCandidate"] = field(default_factory=list)   # further valid variants
+    margin: float = float("nan")       # rad: the least joint-limit room over T_m, the grasp and the lift
 
     def to_json(self) -> dict:
         out = self.pose.to_json()
@@ -314,9 +321,11 @@ class Planner:
         return sorted(ranked, key=lambda c: not c.reachable)
 
     def _judge(self, spec: pm.CandidateSpec, T_object, symmetry, q_start, env, keep: int = 1) -> RankedCandidate:
-        """The candidate's variants in reach-score order through collision-free IK: the first
-        with `good_clearance` (else the one with the most), plus up to keep - 1 further valid
-        variants as alternatives (for the path search)."""
+        """The candidate's best variants by reach score through collision-free IK at T_m and IK
+        of the manipulation that follows (grasp, lift): of the valid ones, the one that leaves the
+        arm the most room to its joint limits over T_m, the grasp and the lift (then the most
+        clearance), plus up to keep - 1 further valid variants as alternatives (for the path
+        search). The demonstrator takes the same choice, so demonstrations and runs agree."""
         variants = pm.pre_manipulation_variants(T_object, spec, symmetry)
         within = [v for v in variants if v.reachable][:self.config.variants_per_candidate]
         if not within:
@@ -329,19 +338,37 @@ class Planner:
             if not solutions:
                 failures.append(report)
                 continue
-            valid.append(RankedCandidate(variant, True, clearance=solutions[0].clearance, solutions=solutions))
-            good = [c for c in valid if c.clearance >= self.config.good_clearance]
-            if good and len(valid) >= keep:
-                break
+            margin = self._manipulation_margin(variant, self._full(q_start, variant.sides, solutions[0].q))
+            if margin is None:
+                failures.append(IKReport(no_ik=1, messages={"no_ik": "the grasp or the lift after it is out of reach"}))
+                continue
+            valid.append(RankedCandidate(variant, True, clearance=solutions[0].clearance, solutions=solutions,
+                                         margin=margin))
         if valid:
-            good = [c for c in valid if c.clearance >= self.config.good_clearance]
-            best = good[0] if good else max(valid, key=lambda c: c.clearance)
+            good = [c for c in valid if c.clearance >= self.config.good_clearance] or valid
+            best = max(good, key=lambda c: (round(c.margin, 3), c.clearance))
             best.variants_tried = tried
             best.alternatives = [c for c in valid if c is not best][:keep - 1]
             return best
         code = _dominant(failures)
         return RankedCandidate(within[0], False, f"none of {len(within)} variants is reachable: "
                                + failures[0].reason(), code, variants_tried=len(within))
+
+    def _manipulation_margin(self, variant: pm.PreManipulation, q_at_goal: np.ndarray) -> float | None:
+        """From T_m, the policy grasps and lifts: both palm poses must be within reach (IK
+        within limits from the T_m solution; contact with the object is the point, so no
+        collision check). Returns the least joint-limit room (rad) over T_m, the grasp and the
+        lift, or None when the manipulation is out of reach."""
+        q = np.array(q_at_goal, dtype=np.float64)
+        margin = _limit_room(q, variant.sides)
+        for side in variant.sides:
+            for target in pm.manipulation_poses(variant.grasps[side]):
+                result = self.kin.solve_ik(side, target, q, d.palm_frame(side))
+                if not result.success:
+                    return None
+                q = result.q
+                margin = min(margin, _limit_room(q, (side,)))
+        return margin
 
     def _solve_poses(self, poses: dict, q_start, env, frame: str, wanted: int | None = None
                      ) -> tuple[list[GoalSolution], IKReport]:

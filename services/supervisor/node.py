@@ -57,7 +57,12 @@ class BusPorts:
         return {**reply, "candidates": reachable}
 
     def plan(self, goal: dict):
-        return self.bus.query(self.keys.planner_plan, {"palm": goal["pre_manipulation"]["poses"]}, timeout=20.0)
+        """To exactly the T_m the policy will be given; naming the object lets the planner put its
+        model in the world instead of its camera voxels (which the hand must approach)."""
+        pose = goal["pose"]
+        request = {"palm": goal["pre_manipulation"]["poses"], "object": goal["object"],
+                   "position": pose["position"], "quaternion_xyzw": pose["quaternion_xyzw"]}
+        return self.bus.query(self.keys.planner_plan, request, timeout=20.0)
 
     def execute(self, trajectory, timeout_s: float) -> dict:
         return self.bus.query(self.keys.robot_execute, trajectory, timeout=timeout_s)
