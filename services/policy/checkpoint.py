@@ -69,6 +69,7 @@ def save_checkpoint(path: str | Path, model: ActionChunkCVAE, config: PolicyConf
     weights = {name: t.detach().to("cpu").contiguous() for name, t in model.state_dict().items()}
     tmp = path / (WEIGHTS_FILE + ".tmp")
     save_file(weights, str(tmp), metadata={"format": FORMAT, "version": str(VERSION)})
+    os.chmod(tmp, 0o644)                # safetensors writes 0600; a service may run as another user
     digest = _sha256(tmp)
     os.replace(tmp, path / WEIGHTS_FILE)
     document = {

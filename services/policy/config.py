@@ -108,7 +108,7 @@ class AugmentConfig:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 5000
+    steps: int = 3000                   # ~11 min on 2 idle cores; success vs steps: docs/policy.md
     batch_size: int = 32
     lr: float = 3e-4                    # from scratch, small model: far above ACT's 1e-5
     weight_decay: float = 1e-4
