@@ -154,6 +154,34 @@ services:
       timeout: 5s
       retries: 3
       start_period: 60s
+  policy:
+    image: ofa-runtime:latest
+    command:
+    - python
+    - -m
+    - services.policy.node
+    environment:
+      OFA_ZENOH_CONNECT: tcp/router:7447
+      OFA_ZENOH_USER: policy
+      OFA_ZENOH_PASSWORD: policy-dev
+      OFA_ROBOT: ${OFA_ROBOT:-sim0}
+      OFA_RUN_ID: ${OFA_RUN_ID:-compose}
+      OFA_RERUN_URL: rerun+http://viewer:9876/proxy
+    depends_on:
+    - router
+    - viewer
+    - robot
+    restart: on-failure
+    healthcheck:
+      test:
+      - CMD
+      - ofa
+      - health
+      - policy
+      interval: 5s
+      timeout: 5s
+      retries: 3
+      start_period: 60s
   supervisor:
     image: ofa-runtime:latest
     command:
@@ -172,6 +200,7 @@ services:
     - viewer
     - perception
     - planner
+    - policy
     restart: on-failure
     healthcheck:
       test:

@@ -44,7 +44,8 @@ GRAPH: tuple[ServiceSpec, ...] = (
     ServiceSpec("robot", "service", "services.robot.node", depends_on=("sim",), commands_robot=True),
     ServiceSpec("perception", "service", "services.perception.node", depends_on=("sim",)),
     ServiceSpec("planner", "service", "services.planner.node", depends_on=("robot",)),
-    ServiceSpec("supervisor", "service", "services.supervisor.node", depends_on=("perception", "planner"),
+    ServiceSpec("policy", "service", "services.policy.node", depends_on=("robot",), commands_robot=True),
+    ServiceSpec("supervisor", "service", "services.supervisor.node", depends_on=("perception", "planner", "policy"),
                 commands_robot=True),
 )
 

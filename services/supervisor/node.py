@@ -223,7 +223,7 @@ def blueprint():
         rrb.Horizontal(
             rrb.Spatial3DView(name="world", origin="/"),
             rrb.Vertical(
-                rrb.Spatial2DView(name="head camera", origin="world/head/left"),
+                rrb.Spatial2DView(name="head camera: detection", origin="perception/left/image"),
                 rrb.Spatial2DView(name="policy input (hand focus)", origin="policy/input"),
                 rrb.TextLogView(name="stages", origin="supervisor"),
             ),
