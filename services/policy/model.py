@@ -17,7 +17,6 @@ layer contributes (the reference ACT code uses only the first one, a known bug).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
