@@ -284,6 +284,20 @@ def cmd_train(args) -> int:
     return train_main(parser.parse_args(args.train_args))
 
 
+def cmd_eval(args) -> int:
+    from ofa.evaluate import evaluate, markdown, write_report
+    from shared.log import setup_logging
+
+    setup_logging("eval", level="WARNING")
+    report = evaluate(Path(args.policy), args.task, args.split, args.episodes, args.seed, Path(args.runs),
+                      selector=args.selector)
+    out = Path(args.out) if args.out else Path(args.runs) / f"eval-{args.task}-{args.split}"
+    write_report(report, out)
+    print(json.dumps({k: v for k, v in report.items() if k != "records"}, indent=2) if args.json else markdown(report))
+    print(f"report: {out.with_suffix('.md')} and {out.with_suffix('.json')}", file=sys.stderr)
+    return EXIT_OK
+
+
 def cmd_bench(args) -> int:
     from ofa.bench import run_bench
 
@@ -382,6 +396,18 @@ def build_parser() -> argparse.ArgumentParser:
                        add_help=False)
     p.add_argument("train_args", nargs=argparse.REMAINDER)
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="success rate of a policy checkpoint in the twin, through the supervisor")
+    p.add_argument("--policy", required=True, help="checkpoint folder")
+    p.add_argument("--task", required=True)
+    p.add_argument("--split", default="in", choices=["in", "position", "background"])
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=1000, help="first scene seed (collection uses 0…: keep them apart)")
+    p.add_argument("--selector", choices=["chunk", "ensemble"], default=None, help="action selection (default: the service's)")
+    p.add_argument("--out", default=None, help="report path without suffix (default runs/eval-TASK-SPLIT)")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("demo", help="the main job: bring the runtime up, run the demo, shut down (make demo)")
     _add_run_args(p)

@@ -110,6 +110,14 @@ def test_stages_run_in_order_and_success_comes_from_verify():
     assert result["ok"] and not result["success"] and "dropped it" in result["error"]
 
 
+def test_an_end_to_end_policy_skips_the_planned_arrival():
+    ports = ScriptedPorts()
+    runner = TaskRunner(ports, parse_request({"task": "grasp_cup"}), policies=FAST, plan_arrival=False)
+    result = runner.run()
+    assert [s["name"] for s in result["stages"]] == ["LOCATE", "POSE", "MANIPULATE", "VERIFY"]
+    assert ports.calls == ["locate", "pose", "manipulate"] and result["success"]
+
+
 def test_a_flaky_stage_is_retried_then_fails_with_the_stage_named():
     ports = ScriptedPorts()
     ports.failures["locate"] = 1  # fails once, retried

@@ -47,7 +47,8 @@ class SimConfig:
     split: str = "in"
     seed: int = 0
     renderer: str = "auto"          # auto | egl | tiny
-    viz_camera_every: int = 1       # log every n-th camera frame to Rerun
+    viz_camera_every: int = 1       # log every n-th camera frame to Rerun (left RGB)
+    viz_depth_every: int = 5        # … and every n-th depth image (raw float32: 0.9 MB each)
 
     def __post_init__(self):
         if self.mode not in ("realtime", "lockstep"):
@@ -193,15 +194,15 @@ class SimNode(Service):
             self.last_frames[name] = frame
             pub.put(frame)
             self.frames_published += 1
-            if seq % self.config.viz_camera_every == 0:
-                self.log_camera(img)
+            if seq % self.config.viz_camera_every == 0 and (name == "left" or seq % 3 == 0):
+                self.log_camera(img, with_depth=seq % self.config.viz_depth_every == 0)
 
     def repeat_frames(self) -> None:
         """Publish the last frames again, unchanged (same stamp: nothing new happened)."""
         for name, frame in self.last_frames.items():
             self.camera_pubs[name].put(frame)
 
-    def log_camera(self, img) -> None:
+    def log_camera(self, img, with_depth: bool) -> None:
         if not viz.enabled():
             return
         t, base = self.world.time, f"world/head/{img.camera}"
@@ -210,7 +211,7 @@ class SimNode(Service):
         viz.log_data(base, rr.Pinhole(image_from_camera=img.K, width=img.rgb.shape[1], height=img.rgb.shape[0]),
                      sim_time=t)
         viz.log_data(f"{base}/rgb", rr.Image(img.rgb).compress(jpeg_quality=80), sim_time=t)
-        if img.camera == "left":
+        if img.camera == "left" and with_depth:
             viz.log_data(f"{base}/depth", rr.DepthImage(img.depth, meter=1.0), sim_time=t)
 
     # ------------------------------------------------------------------ bus handlers

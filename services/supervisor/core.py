@@ -123,12 +123,16 @@ class TaskRunner:
     """Runs one task. ``progress(stage, detail, elapsed_s)`` is called as stages start and end."""
 
     def __init__(self, ports: Ports, request: TaskRequest, progress: Callable[[str, str, float], None] | None = None,
-                 policies: dict[str, StagePolicy] | None = None, verify: Callable | None = None):
+                 policies: dict[str, StagePolicy] | None = None, verify: Callable | None = None,
+                 plan_arrival: bool = True):
         self.ports = ports
         self.request = request
         self.progress = progress or (lambda *a: None)
         self.policies = policies or STAGE_POLICIES
         self.verify_fn = verify
+        # False for end-to-end policies (the ACT baseline) that start from the initial pose:
+        # no pre-manipulation pose, no planned arrival; the policy does the whole reach itself.
+        self.plan_arrival = plan_arrival
         self.abort_event = threading.Event()
         self.stages: list[StageRecord] = []
         self.t0 = time.monotonic()
@@ -148,15 +152,18 @@ class TaskRunner:
         try:
             self.stage("LOCATE", lambda: self.ports.locate(obj), describe=lambda r: f"found {obj} (confidence {r.get('confidence', r.get('score', 0)):.2f})")
             pose = self.stage("POSE", lambda: self.ports.pose(obj), describe=lambda r: f"score {r.get('score', 0):.2f}")
-            pm = self.stage("PRE_MANIPULATION", lambda: self.ports.pre_manipulation(obj, pose, hands),
-                            describe=lambda r: f"candidate {r['candidates'][0].get('name', '?')} for {hands}")
-            trajectory = self.stage("PLAN", lambda: self.ports.plan({"pre_manipulation": pm["candidates"][0], "object": obj,
-                                                                     "pose": pose}),
-                                    describe=lambda t: f"{t.duration:.2f} s trajectory, {len(t.time)} points")
-            self.stage("MOVE", lambda: self.ports.execute(trajectory, self.policies["MOVE"].timeout_s),
-                       describe=lambda r: f"arrived (error {r.get('final_error_rad', 0):.4f} rad)")
+            target = None
+            if self.plan_arrival:
+                pm = self.stage("PRE_MANIPULATION", lambda: self.ports.pre_manipulation(obj, pose, hands),
+                                describe=lambda r: f"candidate {r['candidates'][0].get('name', '?')} for {hands}")
+                target = pm["candidates"][0]
+                trajectory = self.stage("PLAN", lambda: self.ports.plan({"pre_manipulation": target, "object": obj,
+                                                                         "pose": pose}),
+                                        describe=lambda t: f"{t.duration:.2f} s trajectory, {len(t.time)} points")
+                self.stage("MOVE", lambda: self.ports.execute(trajectory, self.policies["MOVE"].timeout_s),
+                           describe=lambda r: f"arrived (error {r.get('final_error_rad', 0):.4f} rad)")
             manip = self.stage("MANIPULATE", lambda: self.ports.manipulate(
-                {"task": self.request.task.name, "object": obj, "pre_manipulation": pm["candidates"][0]},
+                {"task": self.request.task.name, "object": obj, "pre_manipulation": target},
                 self.policies["MANIPULATE"].timeout_s), describe=lambda r: f"{r.get('steps', 0)} steps, {r.get('stopped', '')}")
             verdict = self.stage("VERIFY", lambda: self.verify(pose, manip), describe=lambda v: v.get("detail", ""))
             result.update(ok=True, success=bool(verdict.get("success")))

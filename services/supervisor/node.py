@@ -175,7 +175,9 @@ class SupervisorNode(Service):
                 verdict["detail"] += " (perception misses: " + ", ".join(f"{k} x{v}" for k, v in failures.items()) + ")"
             return verdict
 
-        runner = TaskRunner(self.ports, request, progress=self._publish_progress, verify=verify)
+        policy = self.bus.query(self.keys.health("policy"), timeout=5.0)
+        runner = TaskRunner(self.ports, request, progress=self._publish_progress, verify=verify,
+                            plan_arrival=policy.get("start") != "initial")
         self.runner = runner
         original_manipulate = self.ports.manipulate
 

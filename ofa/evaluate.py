@@ -1,0 +1,148 @@
+"""``ofa eval``: a policy's success rate in the twin, through the same path a user's query takes.
+
+    ofa eval --policy CKPT --task grasp_cup --split in --episodes 20 --seed 0
+
+brings the runtime up in lockstep with the checkpoint, and for every episode resets the scene
+(seeded), sends the task to the supervisor (``supervisor/task``) and scores the episode with the
+task's success detector on the sim's ground truth (sampled while the task runs; evaluation is
+the one reader of ground truth). The supervisor's own verdict (from perception) is reported
+beside it. Output: success rate with a 95 % Wilson interval, failures by stage, timings, as
+JSON and Markdown.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+import uuid
+from pathlib import Path
+
+from tqdm import tqdm
+
+from deploy.graph import GRAPH
+from deploy.launcher import Launcher, LaunchOptions, free_port
+from shared.errors import OfaError
+from shared.objects.scenes import task_spec
+from shared.success import SuccessDetector
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion (sound at 0 and n successes too)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+class GroundTruthWatcher:
+    """Samples the target's true pose while a task runs and feeds the success detector."""
+
+    def __init__(self, bus, task: str, period_s: float = 0.05):
+        self.bus, self.spec, self.period_s = bus, task_spec(task), period_s
+        rest = bus.query(bus.keys.sim_ground_truth, timeout=10)["objects"][self.spec.object]
+        self.detector = SuccessDetector.for_task(task, rest["position"])
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(5)
+        self.sample()
+
+    def sample(self):
+        truth = self.bus.query(self.bus.keys.sim_ground_truth, timeout=10)
+        obj = truth["objects"][self.spec.object]
+        return self.detector.update(truth["time"], obj["position"], obj["quaternion_xyzw"])
+
+    def _run(self):
+        while not self.stop.wait(self.period_s):
+            try:
+                self.sample()
+            except OfaError:
+                pass
+
+
+def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, seed: int = 0,
+             runs_root: Path = Path("runs"), progress: bool = True, selector: str | None = None) -> dict:
+    task_spec(task)
+    env = {"OFA_SIM_MODE": "lockstep", "OFA_SIM_CAMERAS": '["left"]', "OFA_POLICY_CHECKPOINT": str(Path(policy).resolve())}
+    if selector:
+        env["OFA_POLICY_SELECTOR"] = selector
+    run_id = f"eval-{task}-{split}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
+    launcher = Launcher(LaunchOptions(run_id=run_id, runs_root=runs_root, zenoh_port=free_port(),
+                                      rerun=False, env=env), GRAPH)
+    records, t0 = [], time.monotonic()
+    launcher.up()
+    try:
+        bus = launcher.bus
+        for i in tqdm(range(episodes), desc=f"eval {task}/{split}", unit="ep", disable=not progress):
+            episode_seed = seed + i
+            bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": episode_seed}, timeout=30)
+            bus.query(bus.keys.robot_hold, {}, timeout=10)
+            started = time.monotonic()
+            with GroundTruthWatcher(bus, task) as watcher:
+                try:
+                    result = bus.query(bus.keys.supervisor_task, {"task": task, "timeout_s": 240}, timeout=300)
+                except OfaError as exc:
+                    result = {"ok": False, "success": False, "error": exc.message, "stages": []}
+            truth = watcher.detector.last
+            failed_stage = result.get("failed_stage") or ("VERIFY" if result.get("ok") and not truth.success else None)
+            records.append({"seed": episode_seed, "success": bool(truth.success), "supervisor_success": bool(result.get("success")),
+                            "failed_stage": None if truth.success else failed_stage, "error": None if truth.success else result.get("error"),
+                            "lift_height": round(truth.height, 4), "held_for_s": round(truth.held_for, 3),
+                            "stages": {s["name"]: s["ms"] for s in result.get("stages", [])},
+                            "wall_s": round(time.monotonic() - started, 2)})
+            tqdm.write(f"  seed {episode_seed}: {'success' if truth.success else 'FAILED'} "
+                       f"(lift {truth.height * 100:.1f} cm, held {truth.held_for:.1f} s"
+                       + (f"; {failed_stage}: {result.get('error')}" if not truth.success else "") + ")")
+    finally:
+        launcher.down()
+    return summarize(records, policy=str(policy), task=task, split=split, seed=seed, seconds=time.monotonic() - t0)
+
+
+def summarize(records: list[dict], **meta) -> dict:
+    n = len(records)
+    k = sum(r["success"] for r in records)
+    low, high = wilson_interval(k, n)
+    by_stage: dict[str, int] = {}
+    for r in records:
+        if not r["success"]:
+            by_stage[r["failed_stage"] or "unknown"] = by_stage.get(r["failed_stage"] or "unknown", 0) + 1
+    stage_ms: dict[str, list] = {}
+    for r in records:
+        for name, ms in r["stages"].items():
+            stage_ms.setdefault(name, []).append(ms)
+    median = lambda xs: sorted(xs)[len(xs) // 2] if xs else None
+    agree = sum(r["success"] == r["supervisor_success"] for r in records)
+    return {**meta, "episodes": n, "successes": k, "success_rate": k / n if n else 0.0, "ci95": [low, high],
+            "failures_by_stage": by_stage, "stage_ms_median": {s: median(v) for s, v in stage_ms.items()},
+            "verify_agreement": agree / n if n else None, "records": records}
+
+
+def markdown(report: dict) -> str:
+    low, high = report["ci95"]
+    lines = [f"# ofa eval: {report['task']} ({report['split']} split)", "",
+             f"policy `{report['policy']}`, {report['episodes']} episodes from seed {report['seed']}, lockstep sim", "",
+             f"**success {report['successes']}/{report['episodes']} = {100 * report['success_rate']:.0f} %** "
+             f"(95 % CI {100 * low:.0f}–{100 * high:.0f} %); supervisor's verdict agrees with ground truth in "
+             f"{100 * (report['verify_agreement'] or 0):.0f} % of episodes", "",
+             "| failed stage | episodes |", "|---|---|"]
+    lines += [f"| {stage} | {count} |" for stage, count in sorted(report["failures_by_stage"].items())] or ["| – | 0 |"]
+    lines += ["", "| stage | median ms |", "|---|---|"]
+    lines += [f"| {s} | {ms:.0f} |" for s, ms in report["stage_ms_median"].items() if ms is not None]
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: dict, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(report, indent=2))
+    out.with_suffix(".md").write_text(markdown(report))
