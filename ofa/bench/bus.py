@@ -25,6 +25,7 @@ from shared.bus import Bus, BusConfig
 from shared.messages import CameraFrame
 
 WIDTH, HEIGHT = 1280, 720
+GAP_S = 0.02  # between samples: a camera's pace, not back-to-back bursts
 
 
 def make_frame(seq: int = 0) -> CameraFrame:
@@ -118,11 +119,17 @@ def _bench_through_router(pub: Bus, sub: Bus, frame, raw_bytes: bytes, repeats: 
     raw_pub = pub.session.declare_publisher("bench/raw")
     codec_pub = pub.publisher("bench/codec", drop_when_congested=False)
 
-    raw_t, codec_t, rawq_t, busq_t = [], [], [], []
+    raw_t, built_t, codec_t, rawq_t, busq_t = [], [], [], [], []
     for i in range(repeats + 3):  # three warm-up rounds are discarded
+        time.sleep(GAP_S)
         t0 = time.perf_counter()
         raw_pub.put(raw_bytes)
         t_raw = raw_arrivals.wait() - t0
+        time.sleep(GAP_S)
+        t0 = time.perf_counter()
+        raw_pub.put(frame.rgb.tobytes() + frame.depth.tobytes())  # what a raw sender has to do too
+        t_built = raw_arrivals.wait() - t0
+        time.sleep(GAP_S)
         t0 = time.perf_counter()
         codec_pub.put(frame)
         t_codec = codec_arrivals.wait() - t0
@@ -134,6 +141,7 @@ def _bench_through_router(pub: Bus, sub: Bus, frame, raw_bytes: bytes, repeats: 
         t_busq = time.perf_counter() - t0
         if i >= 3:
             raw_t.append(t_raw)
+            built_t.append(t_built)
             codec_t.append(t_codec)
             rawq_t.append(t_rawq)
             busq_t.append(t_busq)
@@ -142,6 +150,7 @@ def _bench_through_router(pub: Bus, sub: Bus, frame, raw_bytes: bytes, repeats: 
     return {
         "repeats": repeats,
         "frame_raw": _ms(raw_t),
+        "frame_raw_with_tobytes": _ms(built_t),
         "frame_codec": _ms(codec_t),
         "frame_ratio": statistics.median(codec_t) / statistics.median(raw_t),
         "query_raw": _ms(rawq_t),
@@ -157,6 +166,7 @@ def _report(r: dict) -> str:
         f"  encode                      {r['encode']['median_ms']:8.3f} ms median  (p95 {r['encode']['p95_ms']:.3f})",
         f"  decode                      {r['decode']['median_ms']:8.3f} ms median  (zero-copy: {'yes' if r['decode_zero_copy'] else 'NO'})",
         f"  publish->receive raw Zenoh  {r['frame_raw']['median_ms']:8.3f} ms median  (p95 {r['frame_raw']['p95_ms']:.3f})",
+        f"  raw incl. tobytes() per put {r['frame_raw_with_tobytes']['median_ms']:8.3f} ms median  (context: building the bytes)",
         f"  publish->receive codec+bus  {r['frame_codec']['median_ms']:8.3f} ms median  (p95 {r['frame_codec']['p95_ms']:.3f})",
         f"  ratio codec+bus / raw       {r['frame_ratio']:8.3f}x   (goal <= 1.10)",
         f"  JSON query raw get          {r['query_raw']['median_ms']:8.3f} ms median",
