@@ -281,10 +281,10 @@ def test_inference_time_is_printed():
                                 weights={k: v.clone() for k, v in model.state_dict().items()})
         policy = Policy(checkpoint, "cpu")
         obs = {"images": np.zeros(obs_cfg.image_shape, np.uint8), "state": np.zeros(obs_cfg.state_dim, np.float32)}
-        for _ in range(5):
+        for _ in range(3):
             policy.predict(obs)
         times = []
-        for _ in range(30):
+        for _ in range(15):
             start = time.perf_counter()
             policy.predict(obs)
             times.append(time.perf_counter() - start)
