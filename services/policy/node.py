@@ -43,6 +43,7 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "grasp_cu
 class PolicyServiceConfig:
     checkpoint: str = str(SHIPPED_CHECKPOINT)
     device: str = "auto"
+    threads: int = 1                 # torch threads: on a shared CPU, two threads fight (9 ms vs 93 ms per chunk)
     selector: str = "chunk"
     n_action_steps: int = 0          # 0: execute whole chunks
     ensemble_m: float = 0.01
@@ -59,7 +60,7 @@ class PolicyNode(Service):
         path = Path(cfg.checkpoint)
         if not path.exists():
             raise FileNotFoundError(f"no policy checkpoint at {path} (set OFA_POLICY_CHECKPOINT)")
-        self.policy = Policy.load(path, device=cfg.device)
+        self.policy = Policy.load(path, device=cfg.device, threads=cfg.threads)
         self.kinematics = RobotKinematics()
         self.observer = Observer(self.bus)
         self.lockstep = self._lockstep_mode()
