@@ -39,6 +39,9 @@ class SimConfig:
     mode: str = "realtime"          # realtime | lockstep
     physics_hz: int = 240
     camera_hz: float = 15.0
+    right_camera_every: int = 3     # the right camera renders every n-th camera tick (5 Hz): nothing
+                                    # in the pipeline reads it, and a stereo pair at 15 Hz is more
+                                    # than a shared 2-core machine can render in real time
     state_hz: float = 120.0
     width: int = 640
     height: int = 360
@@ -189,6 +192,8 @@ class SimNode(Service):
     def publish_cameras(self) -> None:
         seq = self.world.tick // self.camera_every
         for name, pub in self.camera_pubs.items():
+            if name == "right" and seq % max(1, self.config.right_camera_every):
+                continue
             img = self.world.render_camera(name)
             frame = CameraFrame(name, seq, self.world.time, img.rgb, img.depth, img.K, img.T_world_camera)
             self.last_frames[name] = frame
