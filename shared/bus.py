@@ -173,10 +173,18 @@ class _Worker:
 
 
 class Publisher:
+    """A declared publisher; binary messages are encoded into a buffer it reuses (``put``
+    returns after Zenoh has copied the payload, so the next frame can overwrite it)."""
+
     def __init__(self, pub: zenoh.Publisher):
         self._pub = pub
+        self._scratch: bytearray | None = None
 
     def put(self, value) -> None:
+        if hasattr(value, "_ofa_schema"):
+            self._scratch = codec.encode(value, self._scratch)
+            self._pub.put(self._scratch, encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(codec.schema_of(value)))
+            return
         payload, encoding = to_payload(value)
         self._pub.put(payload, encoding=encoding)
 

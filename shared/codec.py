@@ -99,8 +99,12 @@ def _json_default(value):
     raise TypeError(f"{type(value).__name__} is not JSON-serialisable")
 
 
-def encode(msg) -> bytearray:
-    """Serialise a registered message into one contiguous buffer (one copy of each array)."""
+def encode(msg, out: bytearray | None = None) -> bytearray:
+    """Serialise a registered message into one contiguous buffer (one copy of each array).
+
+    ``out``: a buffer from an earlier encode to write into when the sizes match (a stream of
+    same-shaped frames then skips allocating and page-faulting a fresh buffer every time).
+    """
     sch = _schema(msg)
     fields = {name: getattr(msg, name) for name in sch.json_fields}
     arrays, descriptors, offset = [], [], 0
@@ -127,7 +131,12 @@ def encode(msg) -> bytearray:
     except (TypeError, ValueError) as exc:
         raise CodecError(f"{sch.name}: fields are not plain JSON ({exc})") from exc
     data_start = _aligned(_PREAMBLE.size + len(header))
-    buf = bytearray(data_start + offset)
+    size = data_start + offset
+    if out is not None and len(out) == size:
+        buf = out
+        buf[_PREAMBLE.size + len(header):data_start] = bytes(data_start - _PREAMBLE.size - len(header))
+    else:
+        buf = bytearray(size)
     _PREAMBLE.pack_into(buf, 0, MAGIC, len(header))
     buf[_PREAMBLE.size : _PREAMBLE.size + len(header)] = header
     out = np.frombuffer(buf, dtype=np.uint8)

@@ -217,3 +217,14 @@ def test_peek_schema_and_registry():
     assert "camera_frame" in codec.known_schemas()
     with pytest.raises(ValueError, match="registered twice"):
         message("camera_frame")(type("Dup", (), {"__annotations__": {"x": int}}))
+
+
+def test_encoding_into_a_reused_buffer_gives_the_same_bytes():
+    first = encode(frame())
+    second = frame()
+    object.__setattr__(second, "seq", 99)
+    fresh = bytes(encode(second))
+    reused = encode(second, out=first)
+    assert reused is first and bytes(reused) == fresh
+    small = encode(Blob("x", {}, np.zeros(1), np.zeros(1)), out=first)  # other size: a new buffer
+    assert small is not first and decode(bytes(small)).label == "x"
