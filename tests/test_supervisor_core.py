@@ -10,7 +10,7 @@ import time
 import pytest
 
 from services.supervisor.core import STAGES, StagePolicy, TaskRunner, parse_request
-from shared.errors import OfaError, RequestError
+from shared.errors import NoResponder, OfaError, RequestError
 
 FAST = {name: StagePolicy(2.0, 1, needs) for name, needs in
         [("LOCATE", ("perception",)), ("POSE", ("perception",)), ("PRE_MANIPULATION", ("planner",)),
@@ -148,6 +148,20 @@ def test_a_service_dying_mid_stage_fails_at_once_naming_service_and_stage():
     _, result, _ = run(ports)
     assert result["failed_stage"] == "MANIPULATE" and "the policy service died during MANIPULATE" in result["error"]
     assert time.monotonic() - t0 < 2.0 and ports.held == 1
+
+
+def test_a_call_failing_because_its_service_was_killed_names_the_dead_service():
+    # A killed service's queryable goes before its liveliness token: the call fails with
+    # no_responder first, the death is seen a little later, and the error must name the death.
+    ports = ScriptedPorts()
+
+    def killed():
+        threading.Timer(0.3, lambda: ports.services.discard("policy")).start()
+        raise NoResponder("no service answers ofa/sim0/policy/run")
+
+    ports.on_call["manipulate"] = killed
+    _, result, _ = run(ports)
+    assert result["failed_stage"] == "MANIPULATE" and "the policy service died during MANIPULATE" in result["error"]
 
 
 def test_missing_service_before_a_stage():

@@ -21,6 +21,10 @@ from shared.objects.catalog import load_catalog
 from shared.objects.scenes import TaskSpec, task_for_instruction, task_spec, tasks
 
 RETRY_PAUSE_S = 0.5
+# A killed service's queryable vanishes (the call fails with no_responder) a moment before its
+# liveliness token is seen to drop; this long a grace lets the failure name the dead service.
+DEATH_GRACE_S = 1.0
+PEER_LOST_CODES = ("no_responder", "timeout")
 STAGES = ("LOCATE", "POSE", "PRE_MANIPULATION", "PLAN", "MOVE", "MANIPULATE", "VERIFY")
 
 
@@ -216,6 +220,10 @@ class TaskRunner:
                 raise
             except OfaError as exc:
                 last_error = exc
+                if exc.code in PEER_LOST_CODES:
+                    dead = self._await_death(policy.needs)
+                    if dead:
+                        self._fail(name, start, f"the {dead} service died during {name}", attempt)
                 if exc.code in ("unknown_object", "bad_request", "unsafe_command", "estopped"):
                     break  # retrying cannot help
                 time.sleep(RETRY_PAUSE_S)  # e.g. a restarted service waiting for its first frame
@@ -249,6 +257,15 @@ class TaskRunner:
                     raise _ServiceDied(service)
             if time.monotonic() > deadline:
                 raise OfaError(f"no result within {policy.timeout_s:g} s", code="stage_timeout")
+
+    def _await_death(self, needs: tuple[str, ...]) -> str | None:
+        """The first needed service found dead within DEATH_GRACE_S, or None."""
+        deadline = time.monotonic() + DEATH_GRACE_S
+        while True:
+            missing = [s for s in needs if s not in self.ports.alive()]
+            if missing or time.monotonic() > deadline:
+                return missing[0] if missing else None
+            time.sleep(0.02)
 
     def _check_abort(self, name: str) -> None:
         if self.abort_event.is_set():
