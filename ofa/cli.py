@@ -298,6 +298,14 @@ def cmd_eval(args) -> int:
     return EXIT_OK
 
 
+def cmd_experiment(args) -> int:
+    from ofa.experiment import main as run_experiment
+    from shared.log import setup_logging
+
+    setup_logging("experiment", level="WARNING")
+    return run_experiment(args)
+
+
 def cmd_bench(args) -> int:
     from ofa.bench import run_bench
 
@@ -408,6 +416,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", default="runs")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("experiment", help="a paper experiment end to end (collect, train, eval; cached, resumable)")
+    p.add_argument("name", metavar="table1|position|background|demos")
+    p.add_argument("--tasks", nargs="+", default=None, help="only these tasks (default: the experiment's)")
+    p.add_argument("--methods", nargs="+", default=None, help="only these methods (default: the experiment's)")
+    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per cell")
+    p.add_argument("--train-steps", type=int, default=None, help="training steps (default: the trainer's)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads for training")
+    p.add_argument("--root", default="experiments", help="datasets, checkpoints and reports (default experiments/)")
+    p.add_argument("--results-dir", default="docs/results", help="where <experiment>.md and .png go")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and what is cached; run nothing")
+    p.add_argument("--results-only", action="store_true", help="only rewrite the results from existing reports")
+    p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("demo", help="the main job: bring the runtime up, run the demo, shut down (make demo)")
     _add_run_args(p)
