@@ -435,13 +435,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("bench", help="benchmarks, side by side in one run")
-    p.add_argument("what", choices=["bus", "sim", "perception", "planner"])
+    p.add_argument("what", choices=["bus", "sim", "perception", "planner", "pipeline"])
     p.add_argument("--json", action="store_true")
     p.add_argument("--repeats", type=int, default=50, help="bus: samples per measurement")
     p.add_argument("--seconds", type=float, default=5.0, help="sim: sim seconds per measurement")
     p.add_argument("--scenes", type=int, default=3, help="perception: seeds per task and split")
     p.add_argument("--problems", type=int, default=200, help="planner: planning problems")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tasks-count", type=int, default=5, help="pipeline: tasks through the supervisor")
+    p.add_argument("--task", default="grasp_cup", help="pipeline: the task to run")
+    p.add_argument("--seed", type=int, default=0, help="first seed (pipeline: scene seeds 1000 + seed, ...)")
     p.set_defaults(func=cmd_bench)
     return parser
 

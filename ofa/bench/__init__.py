@@ -23,6 +23,10 @@ def run_bench(what: str, args) -> int:
         from ofa.bench.sim import bench_sim
 
         result = bench_sim(seconds=args.seconds)
+    elif what == "pipeline":
+        from ofa.bench.pipeline import bench_pipeline
+
+        result = bench_pipeline(tasks=args.tasks_count, task=args.task, seed=args.seed, progress=not args.json)
     else:
         print(f"unknown benchmark {what!r}", file=sys.stderr)
         return 2
