@@ -38,6 +38,9 @@ PROGRAMS_PATH = Path(__file__).parent / "data" / "expert.json"
 FPS = 15
 ARRIVAL_CLEARANCE = 0.05   # m the palm stays above the table on the way to T_m
 ARRIVAL_ATTEMPTS = 6
+MAX_JOINT_STEP = 0.15      # rad a joint may turn per ~1 cm of palm motion after the arrival
+ARRIVAL_SPEED = 0.4        # of the joint velocity limits, at most, on the way to T_m
+ARRIVAL_RAISE = 0.08      # m the palm rises over the higher end of the arrival where a straight joint path dips
 
 
 @dataclass(frozen=True)
@@ -45,15 +48,19 @@ class ExpertStep:
     poses: np.ndarray     # (2, 7) palm targets [left, right], xyz + quaternion xyzw
     hands: np.ndarray     # (2, 6) finger actuator targets (rad)
     phase: int            # 0 arrival, 1 manipulation
+    segment: str = ""     # arrive | descend | approach | close | lift | hold
 
 
 @dataclass(frozen=True)
 class Program:
     closure: np.ndarray         # (6,) finger targets at the grasp (rad, Inspire order)
+    close_timing: np.ndarray    # (6, 2) when each actuator closes: [start, end] fractions of the close
+    preshape: np.ndarray | None  # (6,) hand targets reached on the way down to T_m (None: stay open)
     squeeze: float              # m the palm presses past the grasp pose along its normal
     arrive_speed: float         # m/s of the palm on the way to T_m
     approach_s: float
     close_s: float
+    settle_s: float             # s the closed hand waits before the lift (the grip builds up)
     lift_s: float
     hold_s: float
     jitter_position: float      # m, std of the grasp position's variation
@@ -71,6 +78,16 @@ def load_programs(path: Path = PROGRAMS_PATH) -> dict[str, Program]:
     for category, values in data["categories"].items():
         merged = {**defaults, **values}
         merged["closure"] = np.array(merged["closure"], dtype=np.float64)
+        timing = {**defaults.get("close_timing", {}), **values.get("close_timing", {})}
+        unknown = set(timing) - set(d.HAND_ACTUATORS)
+        if unknown:
+            raise ValueError(f"{path}: {category}: close_timing names unknown actuators {sorted(unknown)}")
+        merged["close_timing"] = np.array([timing.get(a, [0.0, 1.0]) for a in d.HAND_ACTUATORS], dtype=np.float64)
+        if not np.all((0.0 <= merged["close_timing"]) & (merged["close_timing"] <= 1.0)
+                      & (merged["close_timing"][:, :1] < merged["close_timing"][:, 1:])):
+            raise ValueError(f"{path}: {category}: close_timing must be [start, end] with 0 <= start < end <= 1")
+        preshape = merged.get("preshape")
+        merged["preshape"] = None if preshape is None else np.array(preshape, dtype=np.float64)
         out[category] = Program(**{k: merged[k] for k in Program.__dataclass_fields__})
     return out
 
@@ -154,29 +171,35 @@ class Expert:
 
         distance = max(np.linalg.norm(pm.poses[s][:3, 3] - start_palms[s][:3, 3]) for s in pm.sides)
         n_arrive = max(8, int(round(FPS * (0.8 + distance / (prog.arrive_speed * speed)))))
-        arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed)
+        arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
+                                         {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides})
         segments = [
-            (0, arrival, None),
-            (0, descent, None),
-            (1, {s: _pose_path(pm.poses[s], grasps[s], self._frames(prog.approach_s / speed)) for s in pm.sides}, None),
-            (1, {s: _pose_path(grasps[s], squeezed[s], self._frames(prog.close_s / speed)) for s in pm.sides}, closure),
-            (1, {s: _pose_path(squeezed[s], lifted[s], self._frames(prog.lift_s / speed)) for s in pm.sides}, closure),
-            (1, {s: [lifted[s]] * self._frames(prog.hold_s) for s in pm.sides}, closure),
+            ("arrive", 0, arrival, None),
+            ("descend", 0, descent, prog.preshape),
+            ("approach", 1, {s: _pose_path(pm.poses[s], grasps[s], self._frames(prog.approach_s / speed)) for s in pm.sides}, prog.preshape),
+            ("close", 1, {s: _pose_path(grasps[s], squeezed[s], self._frames(prog.close_s / speed)) for s in pm.sides}, closure),
+            ("settle", 1, {s: [squeezed[s]] * self._frames(prog.settle_s) for s in pm.sides}, closure),
+            ("lift", 1, {s: _pose_path(squeezed[s], lifted[s], self._frames(prog.lift_s / speed)) for s in pm.sides}, closure),
+            ("hold", 1, {s: [lifted[s]] * self._frames(prog.hold_s) for s in pm.sides}, closure),
         ]
         steps, hands = [], np.array(start_hands, dtype=np.float64).reshape(2, 6)
         current = {s: start_palms[s] for s in d.SIDES}
-        for phase, paths, hand_goal in segments:
+        for name, phase, paths, hand_goal in segments:
             n = len(next(iter(paths.values())))
             start = hands.copy()
+            timing = prog.close_timing if name == "close" else np.array([[0.0, 1.0]] * 6)
             for k in range(n):
+                # each actuator moves linearly (like a trigger) over its own part of the segment
+                alpha = np.clip(((k + 1) / n - timing[:, 0]) / (timing[:, 1] - timing[:, 0]), 0.0, 1.0)
                 for s in pm.sides:
                     current[s] = paths[s][k]
-                    if hand_goal is not None:  # fingers close over the segment (linear, like a trigger)
-                        hands[d.SIDES.index(s)] = start[d.SIDES.index(s)] + (k + 1) / n * (hand_goal - start[d.SIDES.index(s)])
-                steps.append(ExpertStep(_pose_rows(current), hands.copy(), phase))
+                    if hand_goal is not None:
+                        i = d.SIDES.index(s)
+                        hands[i] = start[i] + alpha * (hand_goal - start[i])
+                steps.append(ExpertStep(_pose_rows(current), hands.copy(), phase, name))
         return steps, pm
 
-    def _arrival(self, kinematics, q_start: np.ndarray, pm: PreManipulation, n: int, speed: float):
+    def _arrival(self, kinematics, q_start: np.ndarray, pm: PreManipulation, n: int, speed: float, then: dict):
         """The way to T_m: a min-jerk joint-space path to a pose above T_m, bent through a random
         via point (the shoulder and elbow swing a little differently each time), then straight
         down onto T_m. Lower starts of the descent are tried when the higher ones are out of
@@ -185,8 +208,10 @@ class Expert:
         problems = []
         for height in (prog.descend, prog.descend / 2, 0.0):
             above = {s: _translate(pm.poses[s], np.array([0.0, 0.0, height])) for s in pm.sides}
+            # what follows the arrival, densely: the arm must follow it without a wrist flip
+            follow = {s: _dense([above[s], *then[s]]) for s in pm.sides}
             try:
-                path = self._joint_path(kinematics, q_start, pm.sides, above, n)
+                path = self._joint_path(kinematics, q_start, pm.sides, above, n, follow)
             except ValueError as exc:
                 problems.append(f"{height * 100:.0f} cm above T_m: {exc}")
                 continue
@@ -195,26 +220,106 @@ class Expert:
             return path, descent
         raise ValueError("the demonstrator cannot reach T_m: " + "; ".join(problems))
 
-    def _joint_path(self, kinematics, q_start: np.ndarray, sides, goals: dict, n: int) -> dict[str, list]:
-        q_goal = q_start.copy()
+    def _joint_path(self, kinematics, q_start: np.ndarray, sides, goals: dict, n: int,
+                    then: dict | None = None) -> dict[str, list]:
+        """Per arm: palm poses along a min-jerk joint-space path from ``q_start`` to an IK
+        solution for ``goals[side]``, bent through a random via point. Of the arm's IK solutions
+        (from the start, the initial pose and a fixed set of other seeds), the nearest one whose
+        path keeps the palm off the table and from which the poses in ``then[side]`` (what the
+        hand does next) stay in reach is taken."""
+        palms = {}
         for side in sides:
-            result = kinematics.solve_ik_multi_seed(side, goals[side], q_goal, frame=d.palm_frame(side))
-            if not result.success:
-                raise ValueError(f"no IK for the {side} hand ({result.reason})")
-            q_goal[d.arm_slice(side)] = result.q[d.arm_slice(side)]
-        s = _min_jerk(n + 1)[1:]
-        for attempt in range(ARRIVAL_ATTEMPTS):
-            bend = np.zeros_like(q_start)
-            if attempt < ARRIVAL_ATTEMPTS - 1:  # the last try goes straight (in joint space)
-                for side in sides:
-                    arm = d.arm_slice(side)
-                    bend[arm] = self.rng.normal(0.0, self.program.via_bend, d.ARM_DOF) * np.array([1, 1, 1, 0.5, 0.5, 0.5])
-            path = q_start + s[:, None] * (q_goal - q_start) + np.sin(np.pi * s)[:, None] * bend
-            palms = {side: [kinematics.frame_pose(q, d.palm_frame(side)) for q in path] for side in sides}
-            lowest = min(T[2, 3] for poses in palms.values() for T in poses)
-            if lowest >= TABLE.top_z + ARRIVAL_CLEARANCE:
-                return palms
-        raise ValueError(f"every path brings the palm within {ARRIVAL_CLEARANCE * 100:.0f} cm of the table")
+            arm = d.arm_slice(side)
+            solutions = self._goal_configurations(kinematics, side, goals[side], q_start, (then or {}).get(side, ()))
+            if not solutions:
+                raise ValueError(f"no IK for the {side} hand from which the manipulation stays in reach")
+            found = None
+            for q_goal in solutions:
+                # straight in joint space, else through a configuration with the palm raised
+                # half way (a person lifts the hand over the table when the arm swings far)
+                for via in (None, self._raised_via(kinematics, side, q_start, q_goal)):
+                    control = None if via is None else 2.0 * via[arm] - 0.5 * (q_start[arm] + q_goal[arm])
+                    for attempt in range(ARRIVAL_ATTEMPTS):
+                        bend = np.zeros(d.ARM_DOF)
+                        if attempt < ARRIVAL_ATTEMPTS - 1:  # the last try goes without the random bend
+                            bend = self.rng.normal(0.0, self.program.via_bend, d.ARM_DOF) * np.array([1, 1, 1, 0.5, 0.5, 0.5])
+                        path = self._arm_path(q_start, q_goal, control, bend, arm, n)
+                        poses = [kinematics.frame_pose(q, d.palm_frame(side)) for q in path]
+                        if min(T[2, 3] for T in poses) >= TABLE.top_z + ARRIVAL_CLEARANCE:
+                            found = poses
+                            break
+                    if found is not None:
+                        break
+                if found is not None:
+                    break
+            if found is None:
+                raise ValueError(f"every path of the {side} arm brings the palm within "
+                                 f"{ARRIVAL_CLEARANCE * 100:.0f} cm of the table")
+            palms[side] = found
+        return palms
+
+    @staticmethod
+    def _arm_path(q_start, q_goal, control, bend, arm: slice, n: int) -> np.ndarray:
+        """(n', 24) configurations from (excluded) ``q_start`` to ``q_goal`` in min-jerk time,
+        straight in joint space or along the quadratic Bezier curve with ``control``, plus the
+        ``bend``; n' >= n frames, more where the arm's joints would pass ARRIVAL_SPEED of their
+        velocity limit."""
+        while True:
+            u = _min_jerk(n + 1)[1:, None]
+            path = np.repeat(q_start[None], n, axis=0)
+            if control is None:
+                path[:, arm] = q_start[arm] + u * (q_goal[arm] - q_start[arm])
+            else:   # the quadratic Bezier curve through `via` at its middle
+                path[:, arm] = (1 - u) ** 2 * q_start[arm] + 2 * u * (1 - u) * control + u ** 2 * q_goal[arm]
+            path[:, arm] += np.sin(np.pi * u) * bend
+            speed = np.max(np.abs(np.diff(np.vstack([q_start[None], path])[:, arm], axis=0)), axis=0) * FPS
+            ratio = float(np.max(speed / (ARRIVAL_SPEED * d.VELOCITY_LIMIT[arm])))
+            if ratio <= 1.0:
+                return path
+            n = int(np.ceil(n * ratio))
+
+    @staticmethod
+    def _raised_via(kinematics, side: str, q_start: np.ndarray, q_goal: np.ndarray) -> np.ndarray | None:
+        """The arm configuration half way, with the palm lifted to ARRIVAL_RAISE above the
+        higher of its start and end heights (IK from the joint-space midpoint); None if out of
+        reach."""
+        arm = d.arm_slice(side)
+        mid = q_start.copy()
+        mid[arm] = 0.5 * (q_start[arm] + q_goal[arm])
+        T_a, T_b = (kinematics.frame_pose(q, d.palm_frame(side)) for q in (q_start, q_goal))
+        T = kinematics.frame_pose(mid, d.palm_frame(side))
+        T[:3, 3] = 0.5 * (T_a[:3, 3] + T_b[:3, 3])
+        T[2, 3] = max(T_a[2, 3], T_b[2, 3]) + ARRIVAL_RAISE
+        result = kinematics.solve_ik(side, T, mid, frame=d.palm_frame(side))
+        return result.q if result.success else None
+
+    @staticmethod
+    def _goal_configurations(kinematics, side: str, goal: np.ndarray, q_start: np.ndarray, then) -> list[np.ndarray]:
+        """Distinct arm configurations for one palm pose — every closed-form branch of the
+        RM65-B (the planner's), and what damped IK finds from the start — nearest to ``q_start``
+        first, keeping those from which the palm path ``then`` (poses a centimetre or so
+        apart) is followed by IK seeded along the way, as the servo follows it, without any
+        joint jumping more than MAX_JOINT_STEP between poses (near the wrist singularity a
+        small palm motion swings joints 4 and 6 far, faster than the arm can follow)."""
+        from services.planner.ik import analytic_seeds
+
+        arm = d.arm_slice(side)
+        seeds = [q_start, *analytic_seeds(kinematics, side, goal, q_start, d.palm_frame(side), 0.02)]
+        out = []
+        for seed in seeds:
+            result = kinematics.solve_ik(side, goal, seed, frame=d.palm_frame(side))
+            if not result.success or any(np.max(np.abs(result.q[arm] - q[arm])) < 0.1 for q in out):
+                continue
+            q = result.q
+            for T in then:
+                step = kinematics.solve_ik(side, T, q, frame=d.palm_frame(side))
+                if not step.success or np.max(np.abs(step.q[arm] - q[arm])) > MAX_JOINT_STEP:
+                    break
+                q = step.q
+            else:
+                out.append(result.q)
+        weights = np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.25])
+        return sorted(out, key=lambda q: float(np.sum(weights * np.abs(q[arm] - q_start[arm]))))
 
     def _frames(self, seconds: float) -> int:
         return max(2, int(round(seconds * FPS)))
@@ -224,6 +329,19 @@ class Expert:
         T = _translate(T, np.clip(rng.normal(0, prog.jitter_position, 3), -2 * prog.jitter_position, 2 * prog.jitter_position))
         angle = np.radians(np.clip(rng.normal(0, prog.jitter_angle_deg, 3), -2 * prog.jitter_angle_deg, 2 * prog.jitter_angle_deg))
         return _rotate(T, angle)
+
+
+def _dense(poses, step: float = 0.01, angle: float = 0.05) -> list[np.ndarray]:
+    """The piecewise straight palm path through ``poses`` (first excluded) in steps of at most
+    ``step`` m and ``angle`` rad."""
+    out = []
+    for T_a, T_b in zip(poses[:-1], poses[1:]):
+        rotation = Rotation.from_matrix(T_a[:3, :3].T @ T_b[:3, :3]).magnitude()
+        n = max(1, int(np.ceil(max(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]) / step, rotation / angle))))
+        slerp = Slerp([0.0, 1.0], Rotation.from_matrix([T_a[:3, :3], T_b[:3, :3]]))
+        for u in np.arange(1, n + 1) / n:
+            out.append(make_transform(slerp([u]).as_matrix()[0], T_a[:3, 3] + u * (T_b[:3, 3] - T_a[:3, 3])))
+    return out
 
 
 def _translate(T: np.ndarray, offset) -> np.ndarray:

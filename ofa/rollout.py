@@ -67,14 +67,14 @@ def planner_pre_manipulation(planner, world: SimWorld, task: str, T_object: np.n
 
 
 def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in", placement=None,
-                       on_step=None, planner=None) -> dict:
+                       on_step=None, planner=None, programs=None) -> dict:
     """Reset, plan and execute one demonstration; returns success and what happened. With a
     ``planner`` (services.planner.core.Planner), T_m is the planner's choice, as in ``ofa
-    collect`` and at run time."""
+    collect`` and at run time. ``programs`` overrides the demonstrator's (ofa/data/expert.json)."""
     world.reset(make_scene(task, split, seed, placement))
     robot = LocalRobot(world)
     rng = np.random.default_rng([seed, 0xE4])
-    expert = Expert(task, rng)
+    expert = Expert(task, rng, programs)
     gt = world.object_poses()[expert.object.name]
     T_object = transform_from_pose(gt["position"], gt["quaternion_xyzw"])
     pm = planner_pre_manipulation(planner, world, task, T_object) if planner is not None else None

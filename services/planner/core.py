@@ -48,6 +48,9 @@ from shared.objects.catalog import load_catalog
 from shared.robot import description as d
 from shared.robot.kinematics import IKOptions, RobotKinematics
 
+MAX_VARIANTS_TRIED = 18        # a candidate's variants tried with IK at most (until variants_per_candidate are valid)
+MANIPULATION_STEP = 0.01       # m: the manipulation from T_m is followed by IK in steps this long ...
+MANIPULATION_JOINT_STEP = 0.15  # rad: ... no joint turning more per step (a wrist flip the arm cannot follow)
 OBJECT_POINT_SPACING = 0.005   # m between the target model's surface points
 CARTESIAN_STEP = 0.06          # m of palm motion between the waypoints of a Cartesian path
 CARTESIAN_BUMPS = (0.06, 0.15)  # m the Cartesian path rises at its middle (tried in turn)
@@ -101,9 +104,14 @@ class JointGoal:
 
 
 def _limit_room(q: np.ndarray, sides) -> float:
-    """The least distance (rad) of the sides' arm joints to their limits."""
-    return float(min(np.min(np.minimum(q[d.arm_slice(s)] - d.POSITION_LOWER[d.arm_slice(s)],
-                                       d.POSITION_UPPER[d.arm_slice(s)] - q[d.arm_slice(s)])) for s in sides))
+    """The least distance (rad) of the sides' arm joints to their limits, or of joint 5 to 0,
+    the RM65-B's wrist singularity (joints 4 and 6 aligned): near it a small palm motion (the
+    approach, the lift) needs joints 4 and 6 to swing far and fast, and the arm lags behind
+    its targets."""
+    room = min(np.min(np.minimum(q[d.arm_slice(s)] - d.POSITION_LOWER[d.arm_slice(s)],
+                                 d.POSITION_UPPER[d.arm_slice(s)] - q[d.arm_slice(s)])) for s in sides)
+    wrist = min(abs(q[d.arm_slice(s)][4]) for s in sides)
+    return float(min(room, wrist))
 
 
 @dataclass
@@ -118,7 +126,7 @@ class RankedCandidate:
     solutions: list[GoalSolution] = field(default_factory=list)
     variants_tried: int = 0
     alternatives: list["RankedCandidate"] = field(default_factory=list)   # further valid variants
-    margin: float = float("nan")       # rad: the least joint-limit room over T_m, the grasp and the lift
+    margin: float = float("nan")       # rad: the least joint-limit / wrist-singularity room over T_m, grasp, lift
 
     def to_json(self) -> dict:
         out = self.pose.to_json()
@@ -323,22 +331,36 @@ class Planner:
     def _judge(self, spec: pm.CandidateSpec, T_object, symmetry, q_start, env, keep: int = 1) -> RankedCandidate:
         """The candidate's best variants by reach score through collision-free IK at T_m and IK
         of the manipulation that follows (grasp, lift): of the valid ones, the one that leaves the
-        arm the most room to its joint limits over T_m, the grasp and the lift (then the most
+        arm the most room to its joint limits and to the wrist singularity over T_m, the grasp and
+        the lift (then the most
         clearance), plus up to keep - 1 further valid variants as alternatives (for the path
         search). The demonstrator takes the same choice, so demonstrations and runs agree."""
         variants = pm.pre_manipulation_variants(T_object, spec, symmetry)
-        within = [v for v in variants if v.reachable][:self.config.variants_per_candidate]
+        within = [v for v in variants if v.reachable]
         if not within:
             return RankedCandidate(variants[0], False, "out of the arm's reach: the wrist centre would be outside "
                                    "the RM65-B's shell around the shoulder for every variant", "out_of_reach")
         valid, failures, tried = [], [], 0
         for variant in within:
+            if len(valid) >= self.config.variants_per_candidate or tried >= MAX_VARIANTS_TRIED:
+                break
             tried += 1
             solutions, report = self._solve_poses(variant.poses, q_start, env, "palm", wanted=1)
             if not solutions:
                 failures.append(report)
                 continue
             margin = self._manipulation_margin(variant, self._full(q_start, variant.sides, solutions[0].q))
+            if margin is None:
+                # the nearest solution may sit at the wrist singularity; another IK branch may not
+                more, _ = self._solve_poses(variant.poses, q_start, env, "palm")
+                for solution in more:
+                    margin = self._manipulation_margin(variant, self._full(q_start, variant.sides, solution.q))
+                    if margin is not None:
+                        solutions = [solution] + [s for s in more if s is not solution]
+                        break
+            if margin is None and self._manipulation_endpoints_reached(variant, self._full(q_start, variant.sides,
+                                                                                          solutions[0].q)):
+                margin = 0.0  # reachable only through the wrist singularity: valid, ranked last
             if margin is None:
                 failures.append(IKReport(no_ik=1, messages={"no_ik": "the grasp or the lift after it is out of reach"}))
                 continue
@@ -351,24 +373,43 @@ class Planner:
             best.alternatives = [c for c in valid if c is not best][:keep - 1]
             return best
         code = _dominant(failures)
-        return RankedCandidate(within[0], False, f"none of {len(within)} variants is reachable: "
-                               + failures[0].reason(), code, variants_tried=len(within))
+        return RankedCandidate(within[0], False, f"none of {tried} variants is reachable: "
+                               + failures[0].reason(), code, variants_tried=tried)
 
     def _manipulation_margin(self, variant: pm.PreManipulation, q_at_goal: np.ndarray) -> float | None:
-        """From T_m, the policy grasps and lifts: both palm poses must be within reach (IK
-        within limits from the T_m solution; contact with the object is the point, so no
-        collision check). Returns the least joint-limit room (rad) over T_m, the grasp and the
-        lift, or None when the manipulation is out of reach."""
+        """From T_m, the policy grasps and lifts: the palm's straight path T_m → grasp → lifted
+        grasp must be followed by IK from the T_m solution in centimetre steps, within the
+        limits and without a joint jumping (contact with the object is the point, so no
+        collision check). Returns the least joint-limit (and wrist-singularity) room (rad) over
+        T_m, the grasp and the lift, or None when the manipulation is out of reach."""
         q = np.array(q_at_goal, dtype=np.float64)
         margin = _limit_room(q, variant.sides)
+        for side in variant.sides:
+            arm = d.arm_slice(side)
+            waypoints = [variant.poses[side], *pm.manipulation_poses(variant.grasps[side])]
+            for a, b in zip(waypoints[:-1], waypoints[1:]):
+                steps = max(1, int(np.ceil(np.linalg.norm(b[:3, 3] - a[:3, 3]) / MANIPULATION_STEP)))
+                for u in np.arange(1, steps + 1) / steps:
+                    target = b.copy()
+                    target[:3, 3] = a[:3, 3] + u * (b[:3, 3] - a[:3, 3])
+                    result = self.kin.solve_ik(side, target, q, d.palm_frame(side))
+                    if not result.success or np.max(np.abs(result.q[arm] - q[arm])) > MANIPULATION_JOINT_STEP:
+                        return None
+                    q = result.q
+                    margin = min(margin, _limit_room(q, (side,)))
+        return margin
+
+    def _manipulation_endpoints_reached(self, variant: pm.PreManipulation, q_at_goal: np.ndarray) -> bool:
+        """Whether IK reaches the grasp and the lifted grasp from the T_m solution at all (the
+        path between may swing the wrist through its singularity, as for the tray's end grasp)."""
+        q = np.array(q_at_goal, dtype=np.float64)
         for side in variant.sides:
             for target in pm.manipulation_poses(variant.grasps[side]):
                 result = self.kin.solve_ik(side, target, q, d.palm_frame(side))
                 if not result.success:
-                    return None
+                    return False
                 q = result.q
-                margin = min(margin, _limit_room(q, (side,)))
-        return margin
+        return True
 
     def _solve_poses(self, poses: dict, q_start, env, frame: str, wanted: int | None = None
                      ) -> tuple[list[GoalSolution], IKReport]:

@@ -1,0 +1,74 @@
+"""The scripted demonstrator: it grasps for physical reasons in the twin (real PyBullet, the
+robot service's own servo code, the planner's T_m), its failures are detected, and its
+object-relative manipulation stays consistent across placements — the property OFA exploits."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ofa.expert import Expert, load_programs
+from ofa.rollout import run_expert_episode
+from services.planner.core import Planner
+from services.sim.world import SimWorld
+from shared.geometry import make_transform
+from shared.robot import description as d
+from shared.robot.kinematics import RobotKinematics
+from shared.workcell import TABLE
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = SimWorld(renderer="tiny", camera_size=(320, 180))
+    yield w
+    w.close()
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return Planner()
+
+
+def test_the_cup_expert_succeeds_on_seeded_placements(world, planner):
+    results = [run_expert_episode(world, "grasp_cup", seed, planner=planner) for seed in range(5)]
+    successes = [r["seed"] for r in results if r["success"]]
+    assert len(successes) >= 4, [(r["seed"], r["status"]) for r in results]
+    for r in results:
+        if r["success"]:
+            assert r["status"]["height"] >= 0.05
+
+
+def test_a_grasp_that_does_not_close_is_reported_as_a_failure(world, planner):
+    programs = load_programs()
+    programs["cylinder"] = dataclasses.replace(programs["cylinder"], closure=np.zeros(6), jitter_closure=0.0)
+    result = run_expert_episode(world, "grasp_cup", 0, planner=planner, programs=programs)
+    assert not result["success"] and not result["status"]["lifted"]
+
+
+def _manipulation_in_object_frame(steps, T_object):
+    """The right palm's manipulation-phase positions in the object frame."""
+    inverse = np.linalg.inv(T_object)
+    out = [inverse @ np.r_[s.poses[d.SIDES.index("right")][:3], 1.0] for s in steps if s.phase == 1]
+    return np.array(out)[:, :3]
+
+
+def test_the_object_relative_manipulation_is_consistent_across_placements():
+    kinematics = RobotKinematics()
+    q0 = d.initial_configuration()
+    paths = []
+    for seed, (x, y) in enumerate([(0.45, -0.20), (0.52, -0.12), (0.48, -0.28)]):
+        expert = Expert("grasp_cup", np.random.default_rng(seed))
+        T_object = make_transform(np.eye(3), [x, y, TABLE.top_z])
+        steps, _ = expert.plan(T_object, q0, kinematics)
+        assert steps[0].phase == 0 and steps[-1].phase == 1  # arrival first, then manipulation
+        paths.append(_manipulation_in_object_frame(steps, T_object))
+    # speeds differ from episode to episode, so compare where the palm grasps and ends up
+    grasp_starts = np.array([p[0] for p in paths])
+    ends = np.array([p[-1] for p in paths])
+    # symmetric cup: the approach azimuth may differ, the distance to the axis and height may not
+    for points in (grasp_starts, ends):
+        radial = np.linalg.norm(points[:, :2], axis=1)
+        assert np.ptp(radial) < 0.015 and np.ptp(points[:, 2]) < 0.015
+    assert np.all(ends[:, 2] - grasp_starts[:, 2] > 0.06)  # every demonstration lifts
