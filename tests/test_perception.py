@@ -160,3 +160,26 @@ def test_learned_backend_interface_with_a_tiny_random_model(tmp_path, rig, perce
     detection = perception.locate_with_backend(capture.frame, "scanner", backend, capture.joints)
     errors = pose_errors("scanner", detection.T_world_object, capture.truth["scanner"])
     assert errors["add_sym"] < 0.1 * errors["diameter"]
+
+
+def test_the_support_extent_test_matches_scipy_and_world_points_follow_the_camera():
+    from scipy.spatial import ConvexHull, Delaunay
+
+    from services.perception.segmentation import inside_convex_polygon, world_points
+
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        vertices = rng.normal(size=(40, 2))
+        hull = vertices[ConvexHull(vertices).vertices]
+        points = rng.normal(size=(4000, 2)) * 1.5
+        ours, scipy_says = inside_convex_polygon(hull, points), Delaunay(hull).find_simplex(points) >= 0
+        assert np.count_nonzero(ours != scipy_says) <= 2   # points on an edge may go either way
+    # the cached ray directions must follow a camera that moved (same intrinsics)
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    depth = np.full((48, 64), 2.0, dtype=np.float32)
+    for angle in (0.0, 0.3):
+        T = np.eye(4)
+        T[:3, :3] = [[1, 0, 0], [0, math.cos(angle), -math.sin(angle)], [0, math.sin(angle), math.cos(angle)]]
+        T[:3, 3] = [0.1, 0.2, 1.0]
+        centre = world_points(depth, K, T).reshape(48, 64, 3)[24, 32]
+        np.testing.assert_allclose(centre, T[:3, :3] @ [0, 0, 2.0] + T[:3, 3], atol=1e-9)

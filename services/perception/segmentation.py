@@ -18,11 +18,13 @@ Everything is numpy/scipy on the caller's thread; no state is kept between frame
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import ConvexHull, Delaunay
+from scipy.spatial import ConvexHull
 
 from shared.workcell import TABLE
 
@@ -112,16 +114,24 @@ class Scene:
 def world_points(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray) -> np.ndarray:
     """(h*w, 3) world points of every pixel (depth 0 maps to the camera centre)."""
     h, w = depth.shape
-    u = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
-    v = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
-    z = depth.astype(np.float64).reshape(-1)
+    R, t = np.asarray(T_world_camera[:3, :3], dtype=np.float64), T_world_camera[:3, 3]
+    dirs = _ray_directions(h, w, np.asarray(K, dtype=np.float64).tobytes(), R.tobytes())
+    return dirs * depth.astype(np.float64).reshape(-1, 1) + t
+
+
+@functools.lru_cache(maxsize=4)
+def _ray_directions(h: int, w: int, K_bytes: bytes, R_bytes: bytes) -> np.ndarray:
+    """World directions of every pixel's ray (z = 1 in the camera): the head camera rarely
+    moves, so the (h*w, 3) product with its rotation is made once, not per frame."""
+    K = np.frombuffer(K_bytes).reshape(3, 3)
+    R = np.frombuffer(R_bytes).reshape(3, 3)
     rays = np.empty((h, w, 3))
-    rays[..., 0] = u[None, :]
-    rays[..., 1] = v[:, None]
+    rays[..., 0] = ((np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0])[None, :]
+    rays[..., 1] = ((np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1])[:, None]
     rays[..., 2] = 1.0
-    R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
     dirs = rays.reshape(-1, 3) @ R.T
-    return dirs * z[:, None] + t
+    dirs.setflags(write=False)
+    return dirs
 
 
 def _plane_frame(normal: np.ndarray, offset: float, anchor: np.ndarray) -> np.ndarray:
@@ -183,6 +193,18 @@ def fit_plane(points: np.ndarray, params: SegmentationParams = SegmentationParam
     return Plane(normal, float(offset), hull, frame, len(inliers))
 
 
+def inside_convex_polygon(vertices: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Which (n, 2) points lie inside (or on) the convex polygon with counter-clockwise
+    ``vertices`` (ConvexHull's order): left of every edge. False for all with < 3 vertices."""
+    if len(vertices) < 3:
+        return np.zeros(len(xy), dtype=bool)
+    edges = np.roll(vertices, -1, axis=0) - vertices
+    inside = np.ones(len(xy), dtype=bool)
+    for start, edge in zip(vertices, edges):   # a few dozen edges; vectorised over points
+        inside &= edge[0] * (xy[:, 1] - start[1]) - edge[1] * (xy[:, 0] - start[0]) >= 0.0
+    return inside
+
+
 def segment(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray,
             robot_mask=None, params: SegmentationParams = SegmentationParams()) -> Scene:
     """Plane, candidates and clusters of one frame. `robot_mask(points) -> bool array` marks
@@ -206,8 +228,7 @@ def segment(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray,
     above = valid & (height > params.min_height) & (height < params.max_height)
     index = np.flatnonzero(above)
     local = plane.to_plane(points[index])
-    inside = Delaunay(plane.hull).find_simplex(local[:, :2]) >= 0 if len(plane.hull) >= 3 else \
-        np.zeros(len(index), dtype=bool)
+    inside = inside_convex_polygon(plane.hull, local[:, :2])
     index, local = index[inside], local[inside]
     robot = np.zeros(h * w, dtype=bool)
     if robot_mask is not None and len(index):
