@@ -256,7 +256,9 @@ class Expert:
                 raise ValueError(f"every path of the {side} arm brings the palm within "
                                  f"{ARRIVAL_CLEARANCE * 100:.0f} cm of the table")
             palms[side] = found
-        return palms
+        # each arm's path was stretched to its own speed limit: the earlier one waits at its goal
+        n_max = max(len(poses) for poses in palms.values())
+        return {side: poses + [poses[-1]] * (n_max - len(poses)) for side, poses in palms.items()}
 
     @staticmethod
     def _arm_path(q_start, q_goal, control, bend, arm: slice, n: int) -> np.ndarray:
@@ -305,21 +307,24 @@ class Expert:
 
         arm = d.arm_slice(side)
         seeds = [q_start, *analytic_seeds(kinematics, side, goal, q_start, d.palm_frame(side), 0.02)]
-        out = []
+        out, jumping = [], []   # jumping: the path is reached, but a joint swings on the way
         for seed in seeds:
             result = kinematics.solve_ik(side, goal, seed, frame=d.palm_frame(side))
-            if not result.success or any(np.max(np.abs(result.q[arm] - q[arm])) < 0.1 for q in out):
+            if not result.success or any(np.max(np.abs(result.q[arm] - q[arm])) < 0.1 for q in out + jumping):
                 continue
-            q = result.q
+            q, smooth = result.q, True
             for T in then:
                 step = kinematics.solve_ik(side, T, q, frame=d.palm_frame(side))
-                if not step.success or np.max(np.abs(step.q[arm] - q[arm])) > MAX_JOINT_STEP:
+                if not step.success:
                     break
+                smooth &= bool(np.max(np.abs(step.q[arm] - q[arm])) <= MAX_JOINT_STEP)
                 q = step.q
             else:
-                out.append(result.q)
+                (out if smooth else jumping).append(result.q)
         weights = np.array([1.0, 1.0, 1.0, 0.5, 0.5, 0.25])
-        return sorted(out, key=lambda q: float(np.sum(weights * np.abs(q[arm] - q_start[arm]))))
+        # with no smooth branch (a grasp at the wrist singularity, as the tray's) try the others:
+        # the attempt may fail in the twin, and failed attempts are detected and discarded
+        return sorted(out or jumping, key=lambda q: float(np.sum(weights * np.abs(q[arm] - q_start[arm]))))
 
     def _frames(self, seconds: float) -> int:
         return max(2, int(round(seconds * FPS)))

@@ -72,3 +72,20 @@ def test_the_object_relative_manipulation_is_consistent_across_placements():
         radial = np.linalg.norm(points[:, :2], axis=1)
         assert np.ptp(radial) < 0.015 and np.ptp(points[:, 2]) < 0.015
     assert np.all(ends[:, 2] - grasp_starts[:, 2] > 0.06)  # every demonstration lifts
+
+
+def test_a_two_hand_scripted_lift_raises_the_tray(world, planner):
+    # The physics of a bimanual grasp: both hands close on the tray's ends and lift it by
+    # friction alone. (The task's own success needs it level within 10 degrees as well, which
+    # this program does not yet achieve: one end slips a little.)
+    heights = []
+    start = {}
+
+    def watch(k, step, robot):
+        z = world.object_poses()["tray"]["position"][2]
+        start.setdefault("z", z)
+        heights.append(z - start["z"])
+
+    result = run_expert_episode(world, "lift_tray", 0, planner=planner, on_step=watch)
+    assert result["sides"] == ["left", "right"]
+    assert max(heights) > 0.03, f"the tray rose only {max(heights) * 100:.1f} cm"
