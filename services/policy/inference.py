@@ -90,6 +90,14 @@ class Policy:
         return self.checkpoint.fps
 
     @property
+    def demonstration_s(self) -> float | None:
+        """Mean length (s) of the training demonstrations' part the policy runs (the
+        manipulation for OFA, the whole episode for ACT), from the checkpoint's provenance."""
+        p = self.checkpoint.provenance
+        frames, episodes = p.get("train_frames"), len((p.get("episodes") or {}).get("train", []))
+        return frames / episodes / self.fps if frames and episodes else None
+
+    @property
     def start(self) -> str:
         """``pre_manipulation``: run from T_m (OFA variants); ``initial``: from the initial pose (ACT)."""
         return self.config.start

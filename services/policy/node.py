@@ -39,6 +39,9 @@ from shared.service import Service, main_for
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "grasp_cup_ofa"
 
 
+MIN_RUN_S = 8.0
+
+
 @dataclass
 class PolicyServiceConfig:
     checkpoint: str = str(SHIPPED_CHECKPOINT)
@@ -47,7 +50,7 @@ class PolicyServiceConfig:
     selector: str = "chunk"
     n_action_steps: int = 0          # 0: execute whole chunks
     ensemble_m: float = 0.01
-    max_duration_s: float = 8.0
+    max_duration_s: float = 0.0      # 0: the policy's own (see run_duration_s)
     lockstep: str = "auto"           # auto (ask the sim) | on | off
 
 
@@ -100,11 +103,18 @@ class PolicyNode(Service):
         finally:
             self.busy.release()
 
+    def run_duration_s(self) -> float:
+        """How long a run may take: the configured limit, else 1.3 x the policy's mean
+        demonstration (ACT's include the arrival, so they are twice OFA's), at least 8 s."""
+        if self.config.max_duration_s > 0:
+            return self.config.max_duration_s
+        return max(MIN_RUN_S, 1.3 * (self.policy.demonstration_s or 0.0))
+
     def _run(self, body: dict) -> dict:
         settings = RunSettings(selector=body.get("selector", self.config.selector),
                                n_action_steps=body.get("n_action_steps", self.config.n_action_steps) or None,
                                ensemble_m=self.config.ensemble_m,
-                               max_duration_s=float(body.get("max_duration_s", self.config.max_duration_s)))
+                               max_duration_s=float(body.get("max_duration_s") or self.run_duration_s()))
         _, state = self.observer.latest()
         pre_manipulation = self._pre_manipulation(body, state)
         if self.lockstep:
