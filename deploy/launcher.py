@@ -292,7 +292,10 @@ class Launcher:
 
     def run_until(self, stop: threading.Event, poll_s: float = 0.1) -> None:
         while not stop.wait(poll_s):
-            self.supervise_once()
+            try:
+                self.supervise_once()
+            except Exception:  # one bad poll (a health query, a state write) must not end supervision
+                log.exception("supervising the services failed once; going on")
 
     def down(self) -> None:
         """Stop services first (newest first), then the recorder, viewer and router."""

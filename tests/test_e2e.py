@@ -126,7 +126,9 @@ def test_a_service_killed_mid_task_fails_it_clearly_then_comes_back(runtime):
     assert "the policy service died during MANIPULATE" in box["error"]
     assert bus.query(bus.keys.health("robot"))["mode"] == "holding"
     # the launcher restarts it; the next task runs on the new process
-    assert wait_for(lambda: policy.status == "healthy" and policy.proc.pid != old_pid, timeout=90)
+    assert wait_for(lambda: policy.status == "healthy" and policy.proc.pid != old_pid, timeout=90), \
+        f"policy {policy.status}, pid {policy.proc.pid} (killed {old_pid}), restarts {policy.restarts}, " \
+        f"alive {sorted(runtime.alive)}"
     reset(bus, 1003)
     again = plain_zenoh_task(runtime.options.zenoh_endpoint, {"task": "grasp_cup"})
     assert again["ok"] and again["success"], again["error"]
