@@ -10,7 +10,6 @@ parent watch in the service base), so no process outlives it.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import os
@@ -113,20 +112,6 @@ def rerun_cli() -> str:
     return str(candidate) if candidate.exists() else "rerun"
 
 
-def _die_with_parent():
-    """Runs in the child between fork and exec: SIGTERM us when the launcher dies (Linux)."""
-    try:
-        _LIBC.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except Exception:
-        pass
-
-
-try:
-    _LIBC = ctypes.CDLL("libc.so.6", use_errno=True)
-except OSError:  # not Linux: the service base's parent watch still applies
-    _LIBC = None
-
-
 class Launcher:
     def __init__(self, options: LaunchOptions, graph=GRAPH):
         self.options = options
@@ -179,14 +164,15 @@ class Launcher:
     def spawn(self, child: Child) -> None:
         child.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(child.log_path, "ab") as out:
+            # through deploy.exec_with_parent: the child dies with us, and no Python runs
+            # between fork and exec here (a preexec_fn can deadlock in a threaded process)
             child.proc = subprocess.Popen(
-                self.command(child.spec),
+                [sys.executable, "-m", "deploy.exec_with_parent", str(os.getpid()), *self.command(child.spec)],
                 env=self.environment(child.spec),
                 stdout=out,
                 stderr=subprocess.STDOUT,
                 stdin=subprocess.DEVNULL,
                 start_new_session=True,  # a terminal's Ctrl-C reaches only us; we stop children in order
-                preexec_fn=_die_with_parent if _LIBC else None,
             )
         child.status, child.started_at, child.restart_at = "starting", time.monotonic(), None
         log.info("started %s", child.spec.name, extra={"pid": child.proc.pid})
