@@ -30,7 +30,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from shared.geometry import make_transform, pose_from_transform
 from shared.objects.catalog import load_catalog
 from shared.objects.scenes import task_spec
-from shared.pre_manipulation import PreManipulation, for_object, manipulation_lift
+from shared.pre_manipulation import (MANIPULATION_JOINT_STEP, MANIPULATION_STEP, PreManipulation, for_object,
+                                     manipulation_lift)
 from shared.robot import description as d
 from shared.workcell import TABLE
 
@@ -38,7 +39,6 @@ PROGRAMS_PATH = Path(__file__).parent / "data" / "expert.json"
 FPS = 15
 ARRIVAL_CLEARANCE = 0.05   # m the palm stays above the table on the way to T_m
 ARRIVAL_ATTEMPTS = 6
-MAX_JOINT_STEP = 0.15      # rad a joint may turn per ~1 cm of palm motion after the arrival
 ARRIVAL_SPEED = 0.4        # of the joint velocity limits, at most, on the way to T_m
 ARRIVAL_RAISE = 0.08      # m the palm rises over the higher end of the arrival where a straight joint path dips
 
@@ -301,7 +301,7 @@ class Expert:
         RM65-B (the planner's), and what damped IK finds from the start — nearest to ``q_start``
         first, keeping those from which the palm path ``then`` (poses a centimetre or so
         apart) is followed by IK seeded along the way, as the servo follows it, without any
-        joint jumping more than MAX_JOINT_STEP between poses (near the wrist singularity a
+        joint jumping more than MANIPULATION_JOINT_STEP between poses (near the wrist singularity a
         small palm motion swings joints 4 and 6 far, faster than the arm can follow)."""
         from services.planner.ik import analytic_seeds
 
@@ -317,7 +317,7 @@ class Expert:
                 step = kinematics.solve_ik(side, T, q, frame=d.palm_frame(side))
                 if not step.success:
                     break
-                smooth &= bool(np.max(np.abs(step.q[arm] - q[arm])) <= MAX_JOINT_STEP)
+                smooth &= bool(np.max(np.abs(step.q[arm] - q[arm])) <= MANIPULATION_JOINT_STEP)
                 q = step.q
             else:
                 (out if smooth else jumping).append(result.q)
@@ -336,7 +336,7 @@ class Expert:
         return _rotate(T, angle)
 
 
-def _dense(poses, step: float = 0.01, angle: float = 0.05) -> list[np.ndarray]:
+def _dense(poses, step: float = MANIPULATION_STEP, angle: float = 0.05) -> list[np.ndarray]:
     """The piecewise straight palm path through ``poses`` (first excluded) in steps of at most
     ``step`` m and ``angle`` rad."""
     out = []

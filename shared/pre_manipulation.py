@@ -44,6 +44,13 @@ import numpy as np
 from shared.robot import description as d
 
 OFFSETS_PATH = Path(__file__).parent / "objects" / "pre_manipulation.json"
+# After T_m the hand approaches, grasps and lifts along straight palm paths. The arm must follow
+# them smoothly: IK seeded along the way, in steps this long (m), no arm joint turning more than
+# this (rad) per step. Near the RM65-B's wrist singularity (joint 5 ≈ 0) a small palm motion
+# swings joints 4 and 6 far and fast; the arm lags and flings the object. Planner and
+# demonstrator both apply it.
+MANIPULATION_STEP = 0.01
+MANIPULATION_JOINT_STEP = 0.15
 _MIRROR = np.diag([1.0, -1.0, 1.0])   # the object's xz plane
 
 

@@ -49,8 +49,6 @@ from shared.robot import description as d
 from shared.robot.kinematics import IKOptions, RobotKinematics
 
 MAX_VARIANTS_TRIED = 18        # a candidate's variants tried with IK at most (until variants_per_candidate are valid)
-MANIPULATION_STEP = 0.01       # m: the manipulation from T_m is followed by IK in steps this long ...
-MANIPULATION_JOINT_STEP = 0.15  # rad: ... no joint turning more per step (a wrist flip the arm cannot follow)
 OBJECT_POINT_SPACING = 0.005   # m between the target model's surface points
 CARTESIAN_STEP = 0.06          # m of palm motion between the waypoints of a Cartesian path
 CARTESIAN_BUMPS = (0.06, 0.15)  # m the Cartesian path rises at its middle (tried in turn)
@@ -388,12 +386,12 @@ class Planner:
             arm = d.arm_slice(side)
             waypoints = [variant.poses[side], *pm.manipulation_poses(variant.grasps[side])]
             for a, b in zip(waypoints[:-1], waypoints[1:]):
-                steps = max(1, int(np.ceil(np.linalg.norm(b[:3, 3] - a[:3, 3]) / MANIPULATION_STEP)))
+                steps = max(1, int(np.ceil(np.linalg.norm(b[:3, 3] - a[:3, 3]) / pm.MANIPULATION_STEP)))
                 for u in np.arange(1, steps + 1) / steps:
                     target = b.copy()
                     target[:3, 3] = a[:3, 3] + u * (b[:3, 3] - a[:3, 3])
                     result = self.kin.solve_ik(side, target, q, d.palm_frame(side))
-                    if not result.success or np.max(np.abs(result.q[arm] - q[arm])) > MANIPULATION_JOINT_STEP:
+                    if not result.success or np.max(np.abs(result.q[arm] - q[arm])) > pm.MANIPULATION_JOINT_STEP:
                         return None
                     q = result.q
                     margin = min(margin, _limit_room(q, (side,)))
