@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ from services.perception.node import PerceptionConfig, PerceptionNode
 from shared.errors import RemoteError
 from shared.geometry import transform_from_pose
 from shared.messages import RobotState
+from tests.test_bus import wait_for
 
 
 @pytest.fixture(scope="module")
@@ -27,15 +27,6 @@ def node(make_bus):
     service.start()
     yield service
     service.stop()
-
-
-def _wait(predicate, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def _robot_state(joints) -> RobotState:
@@ -55,7 +46,7 @@ def test_node_answers_locate_and_pose_through_the_router(node, bus, captures):
     bus.subscribe(keys.perception_detection, lambda value, _key: (detections.append(value), got.set()))
     bus.put(keys.robot_state, _robot_state(present.joints))
     bus.put(keys.camera("left"), present.frame)
-    assert _wait(lambda: node.frames > 0 and node.health_details()["robot_state"])
+    assert wait_for(lambda: node.frames > 0 and node.health_details()["robot_state"])
 
     reply = bus.query(keys.perception_pose, {"object": "barcode scanner"}, timeout=20)
     assert reply["object"] == "scanner" and reply["frame"] == "world"
@@ -82,7 +73,7 @@ def test_node_answers_locate_and_pose_through_the_router(node, bus, captures):
     assert error.value.code == "bad_request"
 
     bus.put(keys.camera("left"), absent.frame)
-    assert _wait(lambda: node.health_details()["last_frame_seq"] == absent.frame.seq)
+    assert wait_for(lambda: node.health_details()["last_frame_seq"] == absent.frame.seq)
     with pytest.raises(RemoteError) as error:
         bus.query(keys.perception_locate, {"object": "scanner"}, timeout=20)
     assert error.value.code == "not_found"

@@ -3,8 +3,6 @@ answered (a binary joint_trajectory for plans), errors with their codes."""
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -15,6 +13,7 @@ from shared.errors import RemoteError
 from shared.messages import CameraFrame, JointTrajectory, RobotState
 from shared.objects.scenes import make_scene
 from shared.robot import description as d
+from tests.test_bus import wait_for
 
 
 @pytest.fixture(scope="module")
@@ -38,15 +37,6 @@ def node(make_bus):
     service.stop()
 
 
-def _wait(predicate, timeout=5.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
-
-
 def _state(q) -> RobotState:
     return RobotState(stamp=0.0, tick=0, mode="idle", servo_done=0, position=np.asarray(q, dtype=np.float64),
                       velocity=np.zeros(len(q)), wrist_poses=np.zeros((2, 7)), palm_poses=np.zeros((2, 7)))
@@ -64,7 +54,7 @@ def test_the_node_plans_through_the_router(node, bus, capture):
 
     bus.put(keys.robot_state, _state(q))
     bus.put(keys.camera("left"), frame)
-    assert _wait(lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
+    assert wait_for(lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
 
     ranked = bus.query(keys.planner_pre_manipulation, request, timeout=20)
     assert ranked["category"] == "cylinder" and ranked["hands"] == ["right"]
@@ -94,7 +84,7 @@ def test_bad_requests_get_clear_errors(node, bus, capture):
     keys = bus.keys
     bus.put(keys.robot_state, _state(q))
     bus.put(keys.camera("left"), frame)
-    assert _wait(lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
+    assert wait_for(lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
     cases = [
         (b'{"object": "cup", "position": [NaN, 0, 0.75]}', "bad_request", "finite"),
         ({"object": "cup", "position": [0.5, -0.2]}, "bad_request", "3 numbers"),
