@@ -370,6 +370,8 @@ def read_state(runs_root: Path = Path("runs"), run_id: str | None = None) -> dic
 
 
 def pid_alive(pid: int | None) -> bool:
+    """Is the process running? A zombie is not: it has exited and only waits to be reaped
+    (an orphan's new parent, such as a container's PID 1, may never reap it)."""
     if not pid:
         return False
     try:
@@ -378,7 +380,11 @@ def pid_alive(pid: int | None) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True  # no procfs (not Linux): signal 0 is all we can know
+    return stat[stat.rindex(")") + 2] not in "ZX"
 
 
 def stop_launcher(state: dict, timeout_s: float = 30.0) -> bool:

@@ -19,6 +19,7 @@ import zenoh
 
 from shared.bus import router_config
 from shared.log import setup_logging
+from shared.service import exit_if_shutdown_hangs, watch_parent
 
 
 def open_router(listen: list[str], config_file: str | None = None) -> zenoh.Session:
@@ -38,6 +39,8 @@ def main(argv=None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
+    watch_parent(stop)
+    exit_if_shutdown_hangs(stop)
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     session = open_router(listen, args.config)
     log.info("router listening", extra={"endpoints": ",".join(listen), "acl": bool(args.config)})

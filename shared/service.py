@@ -104,8 +104,12 @@ def open_bus(config: BusConfig | None = None, wait_s: float | None = None) -> Bu
             delay = min(delay * 2, 1.0)
 
 
-def _watch_parent(stop: threading.Event) -> None:
-    """Stop when the launcher that started us dies (no orphans after a SIGKILLed launcher)."""
+def watch_parent(stop: threading.Event) -> None:
+    """Stop when the launcher that started us dies (no orphans after a SIGKILLed launcher).
+
+    Belt and braces with the launcher's PDEATHSIG: this also holds where that is not
+    delivered (not Linux, or a sandbox without it).
+    """
     parent = os.environ.get("OFA_PARENT_PID")
     if not parent:
         return
@@ -116,6 +120,22 @@ def _watch_parent(stop: threading.Event) -> None:
                 stop.set()
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+SHUTDOWN_DEADLINE_S = 5.0
+
+
+def exit_if_shutdown_hangs(stop: threading.Event, deadline_s: float = SHUTDOWN_DEADLINE_S) -> None:
+    """Once asked to stop, leave within ``deadline_s`` even if a teardown or a Zenoh close hangs
+    (for example while the router is already gone): a stopped service must not linger."""
+
+    def guard():
+        stop.wait()
+        time.sleep(deadline_s)
+        logging.getLogger(__name__).error("shutdown took over %.0f s, exiting now", deadline_s)
+        os._exit(1)
+
+    threading.Thread(target=guard, name="shutdown-guard", daemon=True).start()
 
 
 def run_service(service_cls: type[Service], config: Any = None) -> int:
@@ -129,7 +149,8 @@ def run_service(service_cls: type[Service], config: Any = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    _watch_parent(stop)
+    watch_parent(stop)
+    exit_if_shutdown_hangs(stop)
     bus = None
     try:
         bus = open_bus()

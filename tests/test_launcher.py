@@ -118,9 +118,21 @@ def test_children_die_with_a_sigkilled_launcher(tmp_path):
         pids = [s["pid"] for s in json.loads(state_file.read_text())["services"].values()]
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        assert wait_for(lambda: not any(pid_alive(p) for p in pids), timeout=10)
+        alive = lambda: [p for p in pids if pid_alive(p)]
+        assert wait_for(lambda: not alive(), timeout=15), f"survived the launcher: {describe(alive())}"
     finally:
         proc.kill()
+
+
+def describe(pids):
+    """What a surviving process is, for the failure message."""
+    def one(pid):
+        try:
+            return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:120] + \
+                " state=" + Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0]
+        except OSError:
+            return "?"
+    return {pid: one(pid) for pid in pids}
 
 
 def test_rerun_recording_collects_what_every_process_logged(tmp_path):
@@ -153,3 +165,13 @@ def test_rerun_recording_collects_what_every_process_logged(tmp_path):
     ports = (str(opts.rerun_port), str(opts.web_port))
     leftovers = subprocess.run(["pgrep", "-f", f"rerun.*--port {ports[0]}"], capture_output=True, text=True).stdout
     assert leftovers.strip() == ""
+
+
+def test_a_zombie_is_not_alive():
+    """An exited child nobody has reaped yet counts as gone (orphans under a non-reaping PID 1)."""
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    assert wait_for(lambda: Path(f"/proc/{child.pid}/stat").read_text().split(") ")[1][0] == "Z", 10)
+    assert not pid_alive(child.pid)
+    child.wait()
+    assert not pid_alive(child.pid)
+    assert pid_alive(os.getpid())

@@ -60,3 +60,20 @@ def test_config_errors_are_clear(tmp_path):
     path.write_text(json.dumps({"sim": {"colour": "red"}}))
     with pytest.raises(ValueError, match="unknown sim settings \\['colour'\\]"):
         load_config("sim", SimSettings, env={"OFA_CONFIG": str(path)})
+
+
+def test_a_service_whose_shutdown_hangs_still_exits():
+    """Asked to stop, a process leaves within the deadline even if its teardown never returns."""
+    import subprocess
+    import sys
+
+    script = ("import threading, time\n"
+              "from shared.service import exit_if_shutdown_hangs\n"
+              "stop = threading.Event()\n"
+              "exit_if_shutdown_hangs(stop, deadline_s=0.2)\n"
+              "stop.set()\n"
+              "time.sleep(60)  # a teardown that hangs\n")
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 1 and time.monotonic() - t0 < 20
+    assert "shutdown took over" in done.stderr
