@@ -267,6 +267,33 @@ def cmd_collect(args) -> int:
     return EXIT_OK if result["episodes"] >= args.episodes else EXIT_FAILED
 
 
+def cmd_expert(args) -> int:
+    from tqdm import tqdm
+
+    from ofa.expert import load_programs
+    from ofa.rollout import expert_trials
+
+    programs = load_programs(Path(args.programs)) if args.programs else None
+    bar = tqdm(total=args.episodes, desc=f"expert {args.task}", unit="ep", disable=None)
+
+    def line(r):
+        if "error" in r:
+            what = f"FAILED to start: {r['error']}"
+        else:
+            st = r["status"]
+            what = (f"{'success' if r['success'] else 'FAILED'} (lift {100 * st['height']:.1f} cm, held "
+                    f"{st['held_for']:.1f} s, tilt {st['tilt_deg']:.0f} deg; grasp {r['pre_manipulation']})")
+        tqdm.write(f"  seed {r['seed']}: {what}")
+        bar.update()
+
+    results = expert_trials(args.task, args.episodes, args.seed, args.split, programs, on_episode=line)
+    bar.close()
+    ok = sum(r["success"] for r in results)
+    print(f"{args.task} ({args.split}): the demonstrator succeeded on {ok}/{len(results)} placements, "
+          f"seeds {args.seed}-{args.seed + args.episodes - 1}")
+    return EXIT_OK if ok == len(results) else EXIT_FAILED
+
+
 def cmd_dataset(args) -> int:
     from ofa import dataset_cli
 
@@ -392,6 +419,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", default="runs")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("expert", help="the demonstrator's success rate on seeded placements, in this process (no runtime)")
+    p.add_argument("task", help="grasp_cup, take_mug, hold_scanner, catch_loopy, pinch_toy, grasp_sanitizer, lift_tray")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0, help="first scene seed")
+    p.add_argument("--split", default="in", choices=["in", "position", "background"])
+    p.add_argument("--programs", default=None, help="a programs file to try instead of ofa/data/expert.json")
+    p.set_defaults(func=cmd_expert)
 
     p = sub.add_parser("dataset", help="inspect a dataset: info, or view an episode in Rerun")
     p.add_argument("action", choices=["info", "view"])

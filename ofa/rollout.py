@@ -90,3 +90,25 @@ def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in",
     return {"task": task, "seed": seed, "success": status.success, "status": status.to_json(),
             "steps": len(steps), "pre_manipulation": pm.name, "ik_error": robot.controller.last_error,
             "sides": list(pm.sides), "hands": task_spec(task).hands}
+
+
+def expert_trials(task: str, episodes: int, seed: int = 0, split: str = "in", programs=None, on_episode=None) -> list[dict]:
+    """The demonstrator's success on ``episodes`` seeded placements, in this process, with the
+    planner's T_m (``ofa expert``): the quick check while tuning ``ofa/data/expert.json`` and
+    ``shared/objects/pre_manipulation.json``. An episode the planner or the demonstrator cannot
+    start counts as a failure with its reason, never as skipped."""
+    from services.planner.core import Planner
+
+    world, planner, out = SimWorld(), Planner(), []
+    try:
+        for s in range(seed, seed + episodes):
+            try:
+                result = run_expert_episode(world, task, s, split, planner=planner, programs=programs)
+            except ValueError as exc:  # no reachable T_m, no IK for the demonstrator's path
+                result = {"task": task, "seed": s, "success": False, "error": str(exc)}
+            out.append(result)
+            if on_episode:
+                on_episode(result)
+    finally:
+        world.close()
+    return out

@@ -89,3 +89,24 @@ def test_a_two_hand_scripted_lift_raises_the_tray(world, planner):
     result = run_expert_episode(world, "lift_tray", 0, planner=planner, on_step=watch)
     assert result["sides"] == ["left", "right"]
     assert max(heights) > 0.03, f"the tray rose only {max(heights) * 100:.1f} cm"
+
+
+def test_ofa_expert_reports_each_placement_and_fails_when_one_fails(tmp_path):
+    """`ofa expert` prints a line per seed and exits non-zero unless every placement succeeded;
+    a programs file under trial replaces the shipped one (here: a hand that never closes)."""
+    import json
+    import subprocess
+    import sys
+
+    from ofa.expert import PROGRAMS_PATH
+
+    ofa = [sys.executable, "-m", "ofa.cli", "expert", "grasp_cup", "--episodes", "1", "--seed", "1"]
+    good = subprocess.run(ofa, capture_output=True, text=True, timeout=300)
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert "seed 1: success" in good.stdout and "succeeded on 1/1" in good.stdout
+
+    programs = json.loads(PROGRAMS_PATH.read_text())
+    programs["categories"]["cylinder"]["closure"] = [0.0] * 6
+    (tmp_path / "open.json").write_text(json.dumps(programs))
+    bad = subprocess.run(ofa + ["--programs", str(tmp_path / "open.json")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 1 and "seed 1: FAILED" in bad.stdout and "succeeded on 0/1" in bad.stdout
