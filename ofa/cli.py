@@ -281,8 +281,9 @@ def cmd_expert(args) -> int:
             what = f"FAILED to start: {r['error']}"
         else:
             st = r["status"]
-            what = (f"{'success' if r['success'] else 'FAILED'} (lift {100 * st['height']:.1f} cm, held "
-                    f"{st['held_for']:.1f} s, tilt {st['tilt_deg']:.0f} deg; grasp {r['pre_manipulation']})")
+            what = (f"{'success' if r['success'] else 'FAILED'} (lifted at most {100 * st['peak_height']:.1f} cm, "
+                    f"held at most {st['longest_hold']:.1f} s, tilt now {st['tilt_deg']:.0f} deg; "
+                    f"grasp {r['pre_manipulation']})")
         tqdm.write(f"  seed {r['seed']}: {what}")
         bar.update()
 

@@ -99,10 +99,12 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
             records.append({"seed": episode_seed, "success": bool(truth.success), "supervisor_success": bool(result.get("success")),
                             "failed_stage": None if truth.success else failed_stage, "error": None if truth.success else result.get("error"),
                             "lift_height": round(truth.height, 4), "held_for_s": round(truth.held_for, 3),
+                            "peak_height": round(truth.peak_height, 4), "longest_hold_s": round(truth.longest_hold, 3),
                             "stages": {s["name"]: s["ms"] for s in result.get("stages", [])},
                             "wall_s": round(time.monotonic() - started, 2)})
             tqdm.write(f"  seed {episode_seed}: {'success' if truth.success else 'FAILED'} "
-                       f"(lift {truth.height * 100:.1f} cm, held {truth.held_for:.1f} s"
+                       f"(lifted at most {truth.peak_height * 100:.1f} cm, held at most {truth.longest_hold:.1f} s, "
+                       f"now {truth.height * 100:.1f} cm"
                        + (f"; {failed_stage}: {result.get('error')}" if not truth.success else "") + ")")
     finally:
         launcher.down()

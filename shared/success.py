@@ -24,10 +24,13 @@ class SuccessStatus:
     height: float           # m above the resting height
     held_for: float         # s continuously lifted (and level)
     tilt_deg: float
+    peak_height: float = 0.0    # m, the highest it has been (success latches: the object may have fallen since)
+    longest_hold: float = 0.0   # s, the longest unbroken hold so far
 
     def to_json(self) -> dict:
         return {"success": self.success, "lifted": self.lifted, "height": round(self.height, 4),
-                "held_for": round(self.held_for, 3), "tilt_deg": round(self.tilt_deg, 2)}
+                "held_for": round(self.held_for, 3), "tilt_deg": round(self.tilt_deg, 2),
+                "peak_height": round(self.peak_height, 4), "longest_hold": round(self.longest_hold, 3)}
 
 
 def tilt_deg(quat_xyzw) -> float:
@@ -62,5 +65,6 @@ class SuccessDetector:
         held = 0.0 if self.lifted_since is None else t - self.lifted_since
         if held >= self.criteria.hold_time - 1e-9:
             self.succeeded = True
-        self.last = SuccessStatus(self.succeeded, lifted, height, held, tilt)
+        self.last = SuccessStatus(self.succeeded, lifted, height, held, tilt,
+                                  max(self.last.peak_height, height), max(self.last.longest_hold, held))
         return self.last

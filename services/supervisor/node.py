@@ -116,8 +116,8 @@ def verify_from_samples(request, rest_pose: dict, samples: list) -> dict:
     if status is None:
         return {"success": False, "detail": "no pose of the object was observed during manipulation"}
     crit = request.task.success
-    detail = (f"lifted {status.height * 100:.1f} cm (need {crit.lift_height * 100:.0f}), held "
-              f"{status.held_for:.1f} s (need {crit.hold_time:.1f}), {len(samples)} observations")
+    detail = (f"lifted at most {status.peak_height * 100:.1f} cm (need {crit.lift_height * 100:.0f}), held at most "
+              f"{status.longest_hold:.1f} s (need {crit.hold_time:.1f}), {len(samples)} observations")
     return {"success": status.success, "detail": detail, **status.to_json()}
 
 
