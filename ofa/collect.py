@@ -83,7 +83,7 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": seed}, timeout=WAIT_S)
     bus.query(bus.keys.robot_hold, {}, timeout=WAIT_S)
     truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
-    detector = SuccessDetector.for_task(task, truth["position"])
+    detector = SuccessDetector.for_task(task, truth["position"], truth["quaternion_xyzw"])
     T_object = transform_from_pose(truth["position"], truth["quaternion_xyzw"])
     recorder.wait_for(lambda: recorder.latest_state is not None and recorder.latest_state.stamp == 0.0,
                       "the robot state after the reset")

@@ -45,7 +45,7 @@ class GroundTruthWatcher:
     def __init__(self, bus, task: str, period_s: float = 0.05):
         self.bus, self.spec, self.period_s = bus, task_spec(task), period_s
         rest = bus.query(bus.keys.sim_ground_truth, timeout=10)["objects"][self.spec.object]
-        self.detector = SuccessDetector.for_task(task, rest["position"])
+        self.detector = SuccessDetector.for_task(task, rest["position"], rest["quaternion_xyzw"])
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
 

@@ -79,7 +79,7 @@ def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in",
     T_object = transform_from_pose(gt["position"], gt["quaternion_xyzw"])
     pm = planner_pre_manipulation(planner, world, task, T_object) if planner is not None else None
     steps, pm = expert.plan(T_object, world.joint_state()[0], robot.kinematics, pm)
-    detector = SuccessDetector.for_task(task, gt["position"])
+    detector = SuccessDetector.for_task(task, gt["position"], gt["quaternion_xyzw"])
     status = None
     for k, step in enumerate(steps):
         if on_step:

@@ -1,6 +1,7 @@
 """Task success, in one place: used by the demonstrator, evaluation and the supervisor's verify.
 
 A task succeeds when its object has been lifted at least ``lift_height`` above where it rested
+— its lowest point, so an object that tipped over is not "lifted" because its frame rose —
 and stayed there for ``hold_time`` seconds without a break (and, for the tray, within
 ``max_tilt_deg`` of level the whole time). The criteria are data (``shared/objects/tasks.json``);
 the object poses come from the sim's ground truth in evaluation and from perception on the
@@ -42,19 +43,30 @@ def tilt_deg(quat_xyzw) -> float:
 class SuccessDetector:
     """Feed it ``(t, position, quaternion)`` samples in time order; it says when the task succeeded."""
 
-    def __init__(self, criteria: SuccessCriteria, rest_height: float):
+    def __init__(self, criteria: SuccessCriteria, rest_position, rest_quat_xyzw=(0.0, 0.0, 0.0, 1.0),
+                 hull: np.ndarray | None = None):
+        """``hull``: the object's convex-hull vertices in its frame (None: a point at the origin)."""
         self.criteria = criteria
-        self.rest_height = float(rest_height)
+        self.hull = np.zeros((1, 3)) if hull is None else np.asarray(hull, dtype=np.float64).reshape(-1, 3)
+        self.rest_height = self.lowest_point(rest_position, rest_quat_xyzw)
         self.lifted_since: float | None = None
         self.succeeded = False
         self.last = SuccessStatus(False, False, 0.0, 0.0, 0.0)
 
     @classmethod
-    def for_task(cls, task: str, rest_position) -> "SuccessDetector":
-        return cls(task_spec(task).success, rest_position[2])
+    def for_task(cls, task: str, rest_position, rest_quat_xyzw=(0.0, 0.0, 0.0, 1.0)) -> "SuccessDetector":
+        from shared.objects.catalog import load_catalog
+
+        spec = task_spec(task)
+        return cls(spec.success, rest_position, rest_quat_xyzw, load_catalog().get(spec.object).hull_points)
+
+    def lowest_point(self, position, quat_xyzw) -> float:
+        """World height of the object's lowest point at this pose."""
+        z_row = quat_to_matrix(quat_xyzw)[2]
+        return float((self.hull @ z_row).min() + float(position[2]))
 
     def update(self, t: float, position, quat_xyzw) -> SuccessStatus:
-        height = float(position[2]) - self.rest_height
+        height = self.lowest_point(position, quat_xyzw) - self.rest_height
         tilt = tilt_deg(quat_xyzw)
         level = self.criteria.max_tilt_deg is None or tilt <= self.criteria.max_tilt_deg
         lifted = height >= self.criteria.lift_height and level

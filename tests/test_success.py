@@ -59,7 +59,20 @@ def test_the_tray_must_stay_level():
     level = SuccessDetector.for_task("lift_tray", [0.5, 0.0, REST])
     assert feed(level, [0.08] * 30, quat=tilted(5.0)).success
     # a cup may tilt: only the tray has a level criterion
-    assert feed(SuccessDetector.for_task("grasp_cup", [0.5, 0.0, REST]), [0.08] * 30, quat=tilted(40.0)).success
+    assert feed(SuccessDetector.for_task("grasp_cup", [0.5, 0.0, REST]), [0.10] * 30, quat=tilted(40.0)).success
+
+
+@pytest.mark.parametrize("task", ["catch_loopy", "hold_scanner", "grasp_sanitizer"])
+def test_an_object_that_tipped_over_is_not_lifted(task):
+    """Tipped onto its side its frame origin rises (Loopy's by 5 cm and more), but its lowest
+    point stays on the table: that is not a lift."""
+    det = SuccessDetector.for_task(task, [0.5, -0.2, REST])
+    quat = tilted(90.0)
+    origin_z = REST - det.lowest_point([0.0, 0.0, 0.0], quat)   # resting on the table, on its side
+    status = feed(det, [origin_z - REST] * 40, quat=quat)
+    assert not status.success and not status.lifted and abs(status.height) < 1e-6
+    if task == "catch_loopy":
+        assert origin_z - REST >= 0.05  # the frame alone would have passed for lifted
 
 
 def test_tilt_of_an_upright_object_is_zero():

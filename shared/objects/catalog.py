@@ -121,6 +121,15 @@ class CatalogObject:
         outline.flags.writeable = False
         return outline
 
+    @cached_property
+    def hull_points(self) -> np.ndarray:
+        """(n, 3) vertices of the model's convex hull, mesh frame: its extreme points in any
+        direction (the success detector finds the object's lowest point with them)."""
+        vertices = self.mesh.vertices
+        points = vertices[ConvexHull(vertices).vertices]
+        points.flags.writeable = False
+        return points
+
     @property
     def footprint_radius(self) -> float:
         """Radius of the circle about the frame's z axis that encloses the footprint."""
