@@ -149,10 +149,11 @@ def test_liveliness_tokens_and_watch(bus, make_bus):
     svc = make_bus()
     svc.declare_alive("planner")
     assert wait_for(lambda: ("planner", True) in seen)
-    assert "planner" in bus.alive_services()
+    # a liveliness get is a network query: on a loaded machine one may time out, so ask again
+    assert wait_for(lambda: "planner" in bus.alive_services())
     svc.close()
     assert wait_for(lambda: ("planner", False) in seen)
-    assert "planner" not in bus.alive_services()
+    assert wait_for(lambda: "planner" not in bus.alive_services())
 
 
 def test_liveliness_notices_a_sigkilled_service_within_one_second(bus, router):

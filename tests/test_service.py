@@ -9,6 +9,7 @@ import pytest
 from shared import __version__
 from shared.config import load_config
 from shared.service import Service
+from tests.test_bus import wait_for
 
 
 class Probe(Service):
@@ -28,7 +29,7 @@ def test_health_reports_state_and_details(bus, make_bus):
     h = bus.query(bus.keys.health("probe"))
     assert h["name"] == "probe" and h["state"] == "ready" and h["version"] == __version__
     assert h["frames"] == 3 and h["last_error"] is None and h["uptime_s"] >= 0
-    assert "probe" in bus.alive_services()
+    assert wait_for(lambda: "probe" in bus.alive_services())  # a liveliness get may time out under load
     svc.record_error("camera stalled")
     assert bus.query(bus.keys.health("probe"))["last_error"] == "camera stalled"
 
