@@ -25,6 +25,7 @@ from pathlib import Path
 from deploy.graph import GRAPH, RERUN_GRPC_PORT, RERUN_WEB_PORT, ZENOH_PORT, ServiceSpec, start_order
 from shared.bus import Bus, BusConfig
 from shared.errors import OfaError
+from shared.service import stop_on_signals
 
 log = logging.getLogger("ofa.launcher")
 
@@ -405,8 +406,7 @@ def stop_launcher(state: dict, timeout_s: float = 30.0) -> bool:
 def run_foreground(launcher: Launcher, on_ready=None) -> int:
     """Bring the graph up, supervise it until SIGINT/SIGTERM, then bring it down."""
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    stop_on_signals(stop, watch_parent=False)  # no lock-taking code in a signal handler (see there)
     try:
         launcher.up()
     except LaunchError as exc:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import threading
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import zenoh
 
 from shared.bus import router_config
 from shared.log import setup_logging
-from shared.service import exit_if_shutdown_hangs, watch_parent
+from shared.service import exit_if_shutdown_hangs, stop_on_signals
 
 
 def open_router(listen: list[str], config_file: str | None = None) -> zenoh.Session:
@@ -37,9 +36,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     log = setup_logging("router")
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    watch_parent(stop)
+    stop_on_signals(stop, log)
     exit_if_shutdown_hangs(stop)
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     session = open_router(listen, args.config)

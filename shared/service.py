@@ -104,22 +104,31 @@ def open_bus(config: BusConfig | None = None, wait_s: float | None = None) -> Bu
             delay = min(delay * 2, 1.0)
 
 
-def watch_parent(stop: threading.Event) -> None:
-    """Stop when the launcher that started us dies (no orphans after a SIGKILLed launcher).
+def stop_on_signals(stop: threading.Event, log: logging.Logger | None = None, watch_parent: bool = True) -> None:
+    """Set ``stop`` on SIGTERM/SIGINT, and when the launcher that started us dies.
 
-    Belt and braces with the launcher's PDEATHSIG: this also holds where that is not
-    delivered (not Linux, or a sandbox without it).
-    """
-    parent = os.environ.get("OFA_PARENT_PID")
-    if not parent:
-        return
+    The signal handler only records the signal; a watcher thread sets the event and logs.
+    Python runs a handler on the main thread between bytecodes, so a handler that takes a
+    lock (``Event.set``, logging) deadlocks when a second signal lands while the first one
+    holds it — a SIGTERMed service then never exits. The parent check (``OFA_PARENT_PID``)
+    backs up the launcher's PDEATHSIG where that is not delivered."""
+    received: list[int] = []
+    signal.signal(signal.SIGTERM, lambda signum, _frame: received.append(signum))
+    signal.signal(signal.SIGINT, lambda signum, _frame: received.append(signum))
+    parent = os.environ.get("OFA_PARENT_PID") if watch_parent else None
 
     def watch():
-        while not stop.wait(0.5):
-            if os.getppid() != int(parent):
+        while not stop.wait(0.1):
+            if received:
+                if log:
+                    log.info("stopping", extra={"signal": signal.Signals(received[0]).name})
+                stop.set()
+            elif parent and os.getppid() != int(parent):
+                if log:
+                    log.info("stopping: the launcher is gone")
                 stop.set()
 
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    threading.Thread(target=watch, name="stop-watch", daemon=True).start()
 
 
 SHUTDOWN_DEADLINE_S = 5.0
@@ -142,14 +151,7 @@ def run_service(service_cls: type[Service], config: Any = None) -> int:
     """Run a service until SIGTERM/SIGINT; returns the process exit code."""
     log = setup_logging(service_cls.name)
     stop = threading.Event()
-
-    def on_signal(signum, _frame):
-        log.info("stopping", extra={"signal": signal.Signals(signum).name})
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    watch_parent(stop)
+    stop_on_signals(stop, log)
     exit_if_shutdown_hangs(stop)
     bus = None
     try:

@@ -78,3 +78,26 @@ def test_a_service_whose_shutdown_hangs_still_exits():
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=30)
     assert done.returncode == 1 and time.monotonic() - t0 < 20
     assert "shutdown took over" in done.stderr
+
+
+def test_a_burst_of_sigterms_still_stops_the_service(router, tmp_path):
+    """Signals that arrive while the last one is being handled must not deadlock the service
+    (a handler that took Event's lock did, when a second SIGTERM landed inside it)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    log = tmp_path / "echo.log"
+    env = {**os.environ, "OFA_ZENOH_CONNECT": router, "OFA_ECHO_NAME": "burst"}
+    env.pop("OFA_PARENT_PID", None)
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([sys.executable, "-m", "tests.fixtures.echo_service"], env=env, stdout=out,
+                                stderr=subprocess.STDOUT)
+    try:
+        assert wait_for(lambda: b"ready" in log.read_bytes(), timeout=30)
+        for _ in range(50):
+            proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0, log.read_text()
+    finally:
+        proc.kill()
