@@ -40,10 +40,13 @@ def tilt_deg(quat_xyzw) -> float:
     return float(np.degrees(np.arccos(np.clip(z[2], -1.0, 1.0))))
 
 
+UPRIGHT = (0.0, 0.0, 0.0, 1.0)  # xyzw: the object frame aligned with the world
+
+
 class SuccessDetector:
     """Feed it ``(t, position, quaternion)`` samples in time order; it says when the task succeeded."""
 
-    def __init__(self, criteria: SuccessCriteria, rest_position, rest_quat_xyzw=(0.0, 0.0, 0.0, 1.0),
+    def __init__(self, criteria: SuccessCriteria, rest_position, rest_quat_xyzw=UPRIGHT,
                  hull: np.ndarray | None = None):
         """``hull``: the object's convex-hull vertices in its frame (None: a point at the origin)."""
         self.criteria = criteria
@@ -54,7 +57,7 @@ class SuccessDetector:
         self.last = SuccessStatus(False, False, 0.0, 0.0, 0.0)
 
     @classmethod
-    def for_task(cls, task: str, rest_position, rest_quat_xyzw=(0.0, 0.0, 0.0, 1.0)) -> "SuccessDetector":
+    def for_task(cls, task: str, rest_position, rest_quat_xyzw=UPRIGHT) -> "SuccessDetector":
         from shared.objects.catalog import load_catalog
 
         spec = task_spec(task)

@@ -109,8 +109,7 @@ class PoseSampler:
 
 
 def verify_from_samples(request, rest_pose: dict, samples: list) -> dict:
-    detector = SuccessDetector.for_task(request.task.name, rest_pose["position"],
-                                        rest_pose.get("quaternion_xyzw", (0.0, 0.0, 0.0, 1.0)))
+    detector = SuccessDetector.for_task(request.task.name, rest_pose["position"], rest_pose["quaternion_xyzw"])
     status = None
     for t, position, quat in sorted(samples, key=lambda s: s[0]):
         status = detector.update(t, position, quat)
