@@ -39,6 +39,7 @@ PROGRAMS_PATH = Path(__file__).parent / "data" / "expert.json"
 FPS = 15
 ARRIVAL_CLEARANCE = 0.05   # m the palm stays above the table on the way to T_m
 ARRIVAL_ATTEMPTS = 6
+GRASP_ATTEMPTS = 4         # jittered grasps drawn before the unjittered one, when the arm cannot follow one
 ARRIVAL_SPEED = 0.4        # of the joint velocity limits, at most, on the way to T_m
 ARRIVAL_RAISE = 0.08      # m the palm rises over the higher end of the arrival where a straight joint path dips
 
@@ -162,17 +163,27 @@ class Expert:
         start_hands = np.stack([q_start[d.hand_slice(s)] for s in d.SIDES])
         prog, rng = self.program, self.rng
         speed = rng.uniform(0.85, 1.2)  # a person is faster or slower on a given day
+        distance = max(np.linalg.norm(pm.poses[s][:3, 3] - start_palms[s][:3, 3]) for s in pm.sides)
+        n_arrive = max(8, int(round(FPS * (0.8 + distance / (prog.arrive_speed * speed)))))
         grasps = {s: self._jittered_grasp(pm.grasps[s]) for s in pm.sides}
         closure = np.clip(prog.closure + rng.normal(0, prog.jitter_closure, 6),
                           d.POSITION_LOWER[d.hand_slice("right")], d.POSITION_UPPER[d.hand_slice("right")])
-        # squeeze: press a little further along the palm normal when the hand closes
-        squeezed = {s: _translate(grasps[s], grasps[s][:3, 2] * prog.squeeze) for s in pm.sides}
-        lifted = {s: _translate(squeezed[s], manipulation_lift()) for s in pm.sides}
-
-        distance = max(np.linalg.norm(pm.poses[s][:3, 3] - start_palms[s][:3, 3]) for s in pm.sides)
-        n_arrive = max(8, int(round(FPS * (0.8 + distance / (prog.arrive_speed * speed)))))
-        arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
-                                         {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides})
+        # The planner vouches for the unjittered grasp; a jittered one near the edge of the arm's
+        # reach may not be followed, and a person then grasps a little differently: draw again,
+        # and last take the grasp as planned.
+        for attempt in range(1, GRASP_ATTEMPTS + 1):
+            # squeeze: press a little further along the palm normal when the hand closes
+            squeezed = {s: _translate(grasps[s], grasps[s][:3, 2] * prog.squeeze) for s in pm.sides}
+            lifted = {s: _translate(squeezed[s], manipulation_lift()) for s in pm.sides}
+            try:
+                arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
+                                                 {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides})
+                break
+            except ValueError:
+                if attempt == GRASP_ATTEMPTS:
+                    raise
+                planned = attempt == GRASP_ATTEMPTS - 1
+                grasps = {s: pm.grasps[s] if planned else self._jittered_grasp(pm.grasps[s]) for s in pm.sides}
         segments = [
             ("arrive", 0, arrival, None),
             ("descend", 0, descent, prog.preshape),

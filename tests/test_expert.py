@@ -74,6 +74,19 @@ def test_the_object_relative_manipulation_is_consistent_across_placements():
     assert np.all(ends[:, 2] - grasp_starts[:, 2] > 0.06)  # every demonstration lifts
 
 
+def test_a_jittered_grasp_out_of_reach_falls_back_to_the_planned_grasp():
+    # Jitter this large puts every drawn grasp metres off: the demonstrator must still start
+    # the demonstration the planner vouched for, grasping exactly where it planned.
+    programs = load_programs()
+    programs["cylinder"] = dataclasses.replace(programs["cylinder"], jitter_position=0.5)
+    kinematics = RobotKinematics()
+    T_object = make_transform(np.eye(3), [0.50, -0.20, TABLE.top_z])
+    expert = Expert("grasp_cup", np.random.default_rng(0), programs)
+    steps, pm = expert.plan(T_object, d.initial_configuration(), kinematics)
+    grasp = [s for s in steps if s.segment == "approach"][-1].poses[d.SIDES.index("right")]
+    np.testing.assert_allclose(grasp[:3], pm.grasps["right"][:3, 3], atol=1e-9)
+
+
 def test_a_two_hand_scripted_lift_raises_the_tray(world, planner):
     # The physics of a bimanual grasp: both hands close on the tray's ends and lift it by
     # friction alone. (The task's own success needs it level within 10 degrees as well, which
