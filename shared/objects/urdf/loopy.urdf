@@ -3,7 +3,7 @@
 <robot name="loopy">
   <link name="loopy">
     <contact>
-      <lateral_friction value="1"/>
+      <lateral_friction value="1.5"/>
       <rolling_friction value="0.0001"/>
       <spinning_friction value="0.001"/>
     </contact>
