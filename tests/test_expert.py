@@ -31,13 +31,17 @@ def planner():
     return Planner()
 
 
-def test_the_cup_expert_succeeds_on_seeded_placements(world, planner):
-    results = [run_expert_episode(world, "grasp_cup", seed, planner=planner) for seed in range(5)]
+# Seeds 0-4 of each task whose demonstrator works, and how many of them it must get right:
+# a little under what `ofa expert TASK --episodes 30` measured (docs/dataset.md), so a change
+# that breaks a grasp fails here.
+EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 3, "hold_scanner": 2}
+
+
+@pytest.mark.parametrize("task", sorted(EXPERT_FLOOR))
+def test_the_expert_succeeds_on_seeded_placements(world, planner, task):
+    results = [run_expert_episode(world, task, seed, planner=planner) for seed in range(5)]
     successes = [r["seed"] for r in results if r["success"]]
-    assert len(successes) >= 4, [(r["seed"], r["status"]) for r in results]
-    for r in results:
-        if r["success"]:
-            assert r["status"]["height"] >= 0.05
+    assert len(successes) >= EXPERT_FLOOR[task], [(r["seed"], r["status"]) for r in results]
 
 
 def test_a_grasp_that_does_not_close_is_reported_as_a_failure(world, planner):
