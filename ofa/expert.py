@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation, Slerp
 
 from shared.geometry import make_transform, pose_from_transform
@@ -42,6 +44,8 @@ ARRIVAL_ATTEMPTS = 6
 GRASP_ATTEMPTS = 4         # jittered grasps drawn before the unjittered one, when the arm cannot follow one
 ARRIVAL_SPEED = 0.4        # of the joint velocity limits, at most, on the way to T_m
 ARRIVAL_RAISE = 0.08      # m the palm rises over the higher end of the arrival where a straight joint path dips
+ARRIVAL_OBJECT_CLEARANCE = 0.01  # m the arm and hand keep from the object on the way (or what they keep at the end)
+OBJECT_POINTS = 4000             # surface points of the object model the arrival is checked against
 
 
 @dataclass(frozen=True)
@@ -177,7 +181,8 @@ class Expert:
             lifted = {s: _translate(squeezed[s], manipulation_lift()) for s in pm.sides}
             try:
                 arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
-                                                 {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides})
+                                                 {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides},
+                                                 self._object_tree(T_object))
                 break
             except ValueError:
                 if attempt == GRASP_ATTEMPTS:
@@ -210,7 +215,13 @@ class Expert:
                 steps.append(ExpertStep(_pose_rows(current), hands.copy(), phase, name))
         return steps, pm
 
-    def _arrival(self, kinematics, q_start: np.ndarray, pm: PreManipulation, n: int, speed: float, then: dict):
+    def _object_tree(self, T_object: np.ndarray) -> cKDTree:
+        """The object's surface points in the world, for the arrival's clearance check."""
+        local = self.object.sample_points(OBJECT_POINTS, seed=0)
+        return cKDTree(local @ T_object[:3, :3].T + T_object[:3, 3])
+
+    def _arrival(self, kinematics, q_start: np.ndarray, pm: PreManipulation, n: int, speed: float, then: dict,
+                 object_tree: cKDTree | None = None):
         """The way to T_m: a min-jerk joint-space path to a pose above T_m, bent through a random
         via point (the shoulder and elbow swing a little differently each time), then straight
         down onto T_m. Lower starts of the descent are tried when the higher ones are out of
@@ -222,7 +233,7 @@ class Expert:
             # what follows the arrival, densely: the arm must follow it without a wrist flip
             follow = {s: _dense([above[s], *then[s]]) for s in pm.sides}
             try:
-                path = self._joint_path(kinematics, q_start, pm.sides, above, n, follow)
+                path = self._joint_path(kinematics, q_start, pm.sides, above, n, follow, object_tree)
             except ValueError as exc:
                 problems.append(f"{height * 100:.0f} cm above T_m: {exc}")
                 continue
@@ -232,12 +243,13 @@ class Expert:
         raise ValueError("the demonstrator cannot reach T_m: " + "; ".join(problems))
 
     def _joint_path(self, kinematics, q_start: np.ndarray, sides, goals: dict, n: int,
-                    then: dict | None = None) -> dict[str, list]:
+                    then: dict | None = None, object_tree: cKDTree | None = None) -> dict[str, list]:
         """Per arm: palm poses along a min-jerk joint-space path from ``q_start`` to an IK
         solution for ``goals[side]``, bent through a random via point. Of the arm's IK solutions
         (from the start, the initial pose and a fixed set of other seeds), the nearest one whose
-        path keeps the palm off the table and from which the poses in ``then[side]`` (what the
-        hand does next) stay in reach is taken."""
+        path keeps the palm off the table and the arm and hand clear of the object
+        (``object_tree``: its surface points), and from which the poses in ``then[side]`` (what
+        the hand does next) stay in reach, is taken."""
         palms = {}
         for side in sides:
             arm = d.arm_slice(side)
@@ -256,7 +268,8 @@ class Expert:
                             bend = self.rng.normal(0.0, self.program.via_bend, d.ARM_DOF) * np.array([1, 1, 1, 0.5, 0.5, 0.5])
                         path = self._arm_path(q_start, q_goal, control, bend, arm, n)
                         poses = [kinematics.frame_pose(q, d.palm_frame(side)) for q in path]
-                        if min(T[2, 3] for T in poses) >= TABLE.top_z + ARRIVAL_CLEARANCE:
+                        if (min(T[2, 3] for T in poses) >= TABLE.top_z + ARRIVAL_CLEARANCE
+                                and _clear_of_object(side, path, object_tree)):
                             found = poses
                             break
                     if found is not None:
@@ -265,7 +278,7 @@ class Expert:
                     break
             if found is None:
                 raise ValueError(f"every path of the {side} arm brings the palm within "
-                                 f"{ARRIVAL_CLEARANCE * 100:.0f} cm of the table")
+                                 f"{ARRIVAL_CLEARANCE * 100:.0f} cm of the table or the arm into the object")
             palms[side] = found
         # each arm's path was stretched to its own speed limit: the earlier one waits at its goal
         n_max = max(len(poses) for poses in palms.values())
@@ -345,6 +358,30 @@ class Expert:
         T = _translate(T, np.clip(rng.normal(0, prog.jitter_position, 3), -2 * prog.jitter_position, 2 * prog.jitter_position))
         angle = np.radians(np.clip(rng.normal(0, prog.jitter_angle_deg, 3), -2 * prog.jitter_angle_deg, 2 * prog.jitter_angle_deg))
         return _rotate(T, angle)
+
+
+@cache
+def _arm_model():
+    from services.planner.robot_model import PlannerRobot
+
+    return PlannerRobot()
+
+
+def _clear_of_object(side: str, path: np.ndarray, object_tree: cKDTree | None) -> bool:
+    """Whether the arm and hand of ``side`` (the planner's sphere model) keep
+    ARRIVAL_OBJECT_CLEARANCE from the object along ``path`` (configurations), or, where the end
+    of the path is nearer than that, no nearer than the end. A joint-space path is not straight
+    in the workspace, and a sweep through a tall object knocks it over before the grasp."""
+    if object_tree is None:
+        return True
+    model = _arm_model()
+
+    def clearance(q) -> float:
+        centres, radii, _ = model.world_spheres(side, q)
+        return float(np.min(object_tree.query(centres)[0] - radii))
+
+    needed = min(ARRIVAL_OBJECT_CLEARANCE, clearance(path[-1])) - 1e-3
+    return all(clearance(q) >= needed for q in path[:-1])
 
 
 def _dense(poses, step: float = MANIPULATION_STEP, angle: float = 0.05) -> list[np.ndarray]:

@@ -91,6 +91,26 @@ def test_a_jittered_grasp_out_of_reach_falls_back_to_the_planned_grasp():
     np.testing.assert_allclose(grasp[:3], pm.grasps["right"][:3, 3], atol=1e-9)
 
 
+def test_an_arrival_that_sweeps_through_the_object_is_refused():
+    from scipy.spatial import cKDTree
+
+    from ofa.expert import _clear_of_object
+
+    kinematics = RobotKinematics()
+    q0 = d.initial_configuration()
+    q1 = q0.copy()
+    q1[d.arm_slice("right")] += np.array([0.4, 0.3, -0.3, 0.2, 0.3, 0.0])
+    path = np.linspace(q0, q1, 20)[1:]
+    middle = kinematics.frame_pose(path[9], d.palm_frame("right"))[:3, 3]
+    end = kinematics.frame_pose(path[-1], d.palm_frame("right"))[:3, 3]
+    blob = np.random.default_rng(0).normal(0.0, 0.01, (200, 3))
+    assert not _clear_of_object("right", path, cKDTree(middle + blob))   # in the way
+    assert _clear_of_object("right", path, cKDTree(middle + blob + [0.0, 0.0, -0.5]))  # far below
+    # where the path ends next to the object, the way there may come as near, not nearer
+    assert _clear_of_object("right", path, cKDTree(end + blob + [0.0, 0.0, 0.02]))
+    assert _clear_of_object("right", path, None)
+
+
 def test_a_two_hand_scripted_lift_raises_the_tray(world, planner):
     # The physics of a bimanual grasp: both hands close on the tray's ends and lift it by
     # friction alone. (The task's own success needs it level within 10 degrees as well, which
