@@ -172,6 +172,7 @@ class Expert:
         grasps = {s: self._jittered_grasp(pm.grasps[s]) for s in pm.sides}
         closure = np.clip(prog.closure + rng.normal(0, prog.jitter_closure, 6),
                           d.POSITION_LOWER[d.hand_slice("right")], d.POSITION_UPPER[d.hand_slice("right")])
+        object_tree = self._object_tree(T_object)
         # The planner vouches for the unjittered grasp; a jittered one near the edge of the arm's
         # reach may not be followed, and a person then grasps a little differently: draw again,
         # and last take the grasp as planned.
@@ -182,7 +183,7 @@ class Expert:
             try:
                 arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
                                                  {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides},
-                                                 self._object_tree(T_object))
+                                                 object_tree)
                 break
             except ValueError:
                 if attempt == GRASP_ATTEMPTS:
