@@ -6,8 +6,8 @@ and the object somewhere in the task's collection rectangle. The expert
 1. **arrives** at the pre-manipulation pose T_m (``shared.pre_manipulation``, computed from the
    object's pose) along a smooth, slightly different path each time (phase 0) — planned in joint
    space (a person's arm does not move in straight lines, and a joint-space path never asks the
-   servo's local IK to jump between arm configurations) and streamed as the palm poses it
-   passes through — then
+   servo's local IK to jump between arm configurations), kept off the table and clear of the
+   object, and streamed as the palm poses it passes through — then
 2. **manipulates** from T_m: approaches the grasp along the palm normal, closes the hand,
    lifts (by ``shared.pre_manipulation.manipulation_lift``, the lift the planner guarantees is
    reachable from T_m) and holds (phase 1). This end trajectory is the same program in T_m's frame in every
