@@ -42,6 +42,10 @@ def test_the_expert_succeeds_on_seeded_placements(world, planner, task):
     results = [run_expert_episode(world, task, seed, planner=planner) for seed in range(5)]
     successes = [r["seed"] for r in results if r["success"]]
     assert len(successes) >= EXPERT_FLOOR[task], [(r["seed"], r["status"]) for r in results]
+    if task == "grasp_cup":  # the cup is still in the hand at the end (Loopy and the scanner may tip once held)
+        for r in results:
+            if r["success"]:
+                assert r["status"]["height"] >= 0.05
 
 
 def test_a_grasp_that_does_not_close_is_reported_as_a_failure(world, planner):
