@@ -9,8 +9,8 @@ and the object somewhere in the task's collection rectangle. The expert
    servo's local IK to jump between arm configurations), kept off the table and clear of the
    object, and streamed as the palm poses it passes through — then
 2. **manipulates** from T_m: approaches the grasp along the palm normal, closes the hand,
-   lifts (by ``shared.pre_manipulation.manipulation_lift``, the lift the planner guarantees is
-   reachable from T_m) and holds (phase 1). This end trajectory is the same program in T_m's frame in every
+   lifts (by its category's ``shared.pre_manipulation.manipulation_lift``, which the planner
+   guarantees is reachable from T_m) and holds (phase 1). This end trajectory is the same program in T_m's frame in every
    episode, up to small human-like variation — the consistency OFA exploits.
 
 The per-category programs (finger closure, lift, timings, variation) are data:
@@ -140,12 +140,12 @@ class Expert:
     def _program_reach_scorer(self, kinematics):
         from shared.pre_manipulation import UNREACHABLE
 
-        prog = self.program
+        prog, lift = self.program, manipulation_lift(self.object.category)
         seed = d.initial_configuration()
 
         def cost(side: str, T_m: np.ndarray) -> float:
             grasp = _translate(T_m, T_m[:3, 2] * (0.05 + prog.squeeze))
-            poses = (_translate(T_m, np.array([0, 0, prog.descend])), T_m, grasp, _translate(grasp, manipulation_lift()))
+            poses = (_translate(T_m, np.array([0, 0, prog.descend])), T_m, grasp, _translate(grasp, lift))
             worst, q = 0.0, seed
             for T in poses:
                 result = kinematics.solve_ik_multi_seed(side, T, q, frame=d.palm_frame(side), random_seeds=4)
@@ -173,13 +173,14 @@ class Expert:
         closure = np.clip(prog.closure + rng.normal(0, prog.jitter_closure, 6),
                           d.POSITION_LOWER[d.hand_slice("right")], d.POSITION_UPPER[d.hand_slice("right")])
         object_tree = self._object_tree(T_object)
+        lift = manipulation_lift(self.object.category)
         # The planner vouches for the unjittered grasp; a jittered one near the edge of the arm's
         # reach may not be followed, and a person then grasps a little differently: draw again,
         # and last take the grasp as planned.
         for attempt in range(1, GRASP_ATTEMPTS + 1):
             # squeeze: press a little further along the palm normal when the hand closes
             squeezed = {s: _translate(grasps[s], grasps[s][:3, 2] * prog.squeeze) for s in pm.sides}
-            lifted = {s: _translate(squeezed[s], manipulation_lift()) for s in pm.sides}
+            lifted = {s: _translate(squeezed[s], lift) for s in pm.sides}
             try:
                 arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
                                                  {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides},

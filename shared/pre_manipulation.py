@@ -214,19 +214,22 @@ def _load(path: Path = OFFSETS_PATH) -> dict[str, tuple[CandidateSpec, ...]]:
 
 
 @functools.cache
-def manipulation_lift(path: Path = OFFSETS_PATH) -> np.ndarray:
-    """The lift that follows every grasp (world vector, m): part of what "reachable" means."""
-    lift = np.asarray(json.loads(path.read_text())["manipulation_lift"], dtype=np.float64)
+def manipulation_lift(category: str | None = None, path: Path = OFFSETS_PATH) -> np.ndarray:
+    """The lift that follows every grasp (world vector, m): the category's own `lift` where it
+    states one, else the default. Part of what "reachable" means."""
+    data = json.loads(path.read_text())
+    spec = data["categories"].get(category, {}) if category is not None else {}
+    lift = np.asarray(spec.get("lift", data["manipulation_lift"]), dtype=np.float64)
     if lift.shape != (3,) or not np.all(np.isfinite(lift)):
-        raise PreManipulationError(f"{path}: manipulation_lift must be 3 finite numbers")
+        raise PreManipulationError(f"{path}: the manipulation lift of {category or 'the default'} must be 3 finite numbers")
     lift.setflags(write=False)
     return lift
 
 
-def manipulation_poses(T_grasp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def manipulation_poses(T_grasp: np.ndarray, category: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The grasp and the lifted grasp: the palm poses the manipulation from T_m passes through."""
     lifted = np.array(T_grasp, dtype=np.float64)
-    lifted[:3, 3] += manipulation_lift()
+    lifted[:3, 3] += manipulation_lift(category)
     return np.array(T_grasp, dtype=np.float64), lifted
 
 

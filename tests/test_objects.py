@@ -21,7 +21,7 @@ OBJECTS = [o.name for o in CATALOG]
 # (x, y, z) extents in metres with tolerance: the sizes the models were designed to.
 EXPECTED_EXTENTS = {
     "cup": ((0.080, 0.080, 0.100), 0.003),
-    "mug": ((0.115, 0.082, 0.095), 0.005),
+    "mug": ((0.123, 0.082, 0.095), 0.005),
     "scanner": ((0.135, 0.064, 0.172), 0.010),
     "loopy": ((0.175, 0.140, 0.200), 0.015),
     "toy": ((0.050, 0.030, 0.041), 0.005),
@@ -213,11 +213,12 @@ def test_cup_is_open(client):
 
 def test_mug_handle_has_a_hole(client):
     _load(client, "mug")
-    # straight down between the wall (x 0.041) and the handle bar (x 0.064..0.074)
-    assert _ray_hit_z(client, 0.052, 0.0, 0.06, 0.0) == pytest.approx(0.030, abs=5e-4)
+    # straight down between the wall (x 0.041) and the handle bar (x 0.0715..0.0825), through
+    # the 3 cm gap the fingers wrap into, onto the lower bar (its top 2.15 cm up)
+    assert _ray_hit_z(client, 0.056, 0.0, 0.06, 0.0) == pytest.approx(0.0215, abs=5e-4)
     outside = p.rayTest((0.2, 0, 0.05), (0, 0, 0.05), physicsClientId=client)[0]
-    assert outside[3][0] == pytest.approx(0.074, abs=5e-4)  # the bar's outer face
-    through = p.rayTest((0.060, 0, 0.05), (0, 0, 0.05), physicsClientId=client)[0]
+    assert outside[3][0] == pytest.approx(0.0825, abs=5e-4)  # the bar's outer face
+    through = p.rayTest((0.066, 0, 0.05), (0, 0, 0.05), physicsClientId=client)[0]
     assert through[3][0] == pytest.approx(0.041, abs=5e-4)  # the wall, seen through the hole
 
 

@@ -150,3 +150,17 @@ def test_bad_input_gives_clear_errors():
     skew[:3, :3] *= 2.0
     with pytest.raises(pm.PreManipulationError, match="rotation"):
         pm.pre_manipulation_poses(skew, "cylinder", Symmetry("continuous"))
+
+
+def test_a_category_may_lift_further_than_the_default(tmp_path):
+    default = pm.manipulation_lift()
+    assert np.allclose(pm.manipulation_lift("cylinder"), default)
+    mug = pm.manipulation_lift("mug")
+    assert mug[2] > default[2]  # a mug hanging from its handle needs the extra height
+    grasp = yaw_pose(0.5, -0.2, 0.8, 0.0)
+    _, lifted = pm.manipulation_poses(grasp, "mug")
+    assert np.allclose(lifted[:3, 3] - grasp[:3, 3], mug) and np.allclose(lifted[:3, :3], grasp[:3, :3])
+    data = pm.OFFSETS_PATH.read_text().replace('"lift": [0.0, 0.0, 0.11]', '"lift": [0.0, 0.11]')
+    (tmp_path / "offsets.json").write_text(data)
+    with pytest.raises(pm.PreManipulationError, match="lift of mug must be 3 finite numbers"):
+        pm.manipulation_lift("mug", tmp_path / "offsets.json")

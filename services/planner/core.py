@@ -384,7 +384,7 @@ class Planner:
         margin = _limit_room(q, variant.sides)
         for side in variant.sides:
             arm = d.arm_slice(side)
-            waypoints = [variant.poses[side], *pm.manipulation_poses(variant.grasps[side])]
+            waypoints = [variant.poses[side], *pm.manipulation_poses(variant.grasps[side], variant.category)]
             for a, b in zip(waypoints[:-1], waypoints[1:]):
                 steps = max(1, int(np.ceil(np.linalg.norm(b[:3, 3] - a[:3, 3]) / pm.MANIPULATION_STEP)))
                 for u in np.arange(1, steps + 1) / steps:
@@ -402,7 +402,7 @@ class Planner:
         path between may swing the wrist through its singularity, as for the tray's end grasp)."""
         q = np.array(q_at_goal, dtype=np.float64)
         for side in variant.sides:
-            for target in pm.manipulation_poses(variant.grasps[side]):
+            for target in pm.manipulation_poses(variant.grasps[side], variant.category):
                 result = self.kin.solve_ik(side, target, q, d.palm_frame(side))
                 if not result.success:
                     return False

@@ -84,9 +84,11 @@ def bowl() -> Model:
 
 
 def mug() -> Model:
-    """Straight mug; the handle is a tube swept from a hole in the wall to a mirrored hole."""
+    """Straight mug; the handle is a tube swept from a hole in the wall to a mirrored hole. The
+    bar stands 3 cm off the wall, so that the Inspire fingers curl round it (in a 2.3 cm gap
+    their tips struck the wall)."""
     radius, height, count = 0.041, 0.095, 72
-    low, high, thickness, reach, width_steps = 0.025, 0.075, 0.010, 0.028, 2
+    low, high, thickness, reach, width_steps = 0.016, 0.082, 0.011, 0.036, 2
     rings = (low - thickness / 2, low, low + thickness / 2,
              high - thickness / 2, high, high + thickness / 2)
     profile, rows = container_profile(radius, radius, height, wall=0.004, floor=0.008,

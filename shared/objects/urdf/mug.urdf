@@ -8,9 +8,9 @@
       <spinning_friction value="0.001"/>
     </contact>
     <inertial>
-      <origin xyz="0.005200017 0 0.036677153" rpy="0 -0.770186034 0"/>
+      <origin xyz="0.008051406 0 0.03706714" rpy="0 -0.450281564 0"/>
       <mass value="0.3"/>
-      <inertia ixx="0.000422485" iyy="0.000530935" izz="0.000464072"
+      <inertia ixx="0.000428865" iyy="0.000588987" izz="0.000502423"
                ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
