@@ -10,8 +10,9 @@ and the object somewhere in the task's collection rectangle. The expert
    object, and streamed as the palm poses it passes through — then
 2. **manipulates** from T_m: approaches the grasp along the palm normal, closes the hand,
    lifts (by its category's ``shared.pre_manipulation.manipulation_lift``, which the planner
-   guarantees is reachable from T_m) and holds (phase 1). This end trajectory is the same program in T_m's frame in every
-   episode, up to small human-like variation — the consistency OFA exploits.
+   guarantees is reachable from T_m) and holds (phase 1). This end trajectory is the same
+   program in T_m's frame in every episode, up to small human-like variation — the consistency
+   OFA exploits.
 
 The per-category programs (finger closure, lift, timings, variation) are data:
 ``ofa/data/expert.json``. The output is a list of :class:`ExpertStep` at the data rate; the

@@ -221,7 +221,8 @@ def manipulation_lift(category: str | None = None, path: Path = OFFSETS_PATH) ->
     spec = data["categories"].get(category, {}) if category is not None else {}
     lift = np.asarray(spec.get("lift", data["manipulation_lift"]), dtype=np.float64)
     if lift.shape != (3,) or not np.all(np.isfinite(lift)):
-        raise PreManipulationError(f"{path}: the manipulation lift of {category or 'the default'} must be 3 finite numbers")
+        raise PreManipulationError(f"{path}: the manipulation lift of {category or 'the default'} "
+                                   "must be 3 finite numbers")
     lift.setflags(write=False)
     return lift
 
