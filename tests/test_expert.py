@@ -16,6 +16,7 @@ from services.sim.world import SimWorld
 from shared.geometry import make_transform
 from shared.robot import description as d
 from shared.robot.kinematics import RobotKinematics
+from shared.success import tilt_deg
 from shared.workcell import TABLE
 
 
@@ -34,12 +35,18 @@ def planner():
 # Seeds 0-4 of each task whose demonstrator works, and how many of them it must get right:
 # a little under what `ofa expert TASK --episodes 30` measured (docs/dataset.md), so a change
 # that breaks a grasp fails here.
-EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 3, "hold_scanner": 2, "take_mug": 4}
+EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 3, "hold_scanner": 2, "take_mug": 4,
+                "lift_tray": 1}
 
 
 @pytest.mark.parametrize("task", sorted(EXPERT_FLOOR))
 def test_the_expert_succeeds_on_seeded_placements(world, planner, task):
-    results = [run_expert_episode(world, task, seed, planner=planner) for seed in range(5)]
+    results = []
+    for seed in range(5):
+        try:
+            results.append(run_expert_episode(world, task, seed, planner=planner))
+        except ValueError as exc:  # no path the demonstrator can follow: a failed attempt, as in `ofa expert`
+            results.append({"seed": seed, "success": False, "status": str(exc)})
     successes = [r["seed"] for r in results if r["success"]]
     assert len(successes) >= EXPERT_FLOOR[task], [(r["seed"], r["status"]) for r in results]
     if task == "grasp_cup":  # the cup is still in the hand at the end (Loopy and the scanner may tip once held)
@@ -115,21 +122,19 @@ def test_an_arrival_that_sweeps_through_the_object_is_refused():
     assert _clear_of_object("right", path, None)
 
 
-def test_a_two_hand_scripted_lift_raises_the_tray(world, planner):
-    # The physics of a bimanual grasp: both hands close on the tray's ends and lift it by
-    # friction alone. (The task's own success needs it level within 10 degrees as well, which
-    # this program does not yet achieve: one end slips a little.)
-    heights = []
-    start = {}
+def test_both_hands_hook_the_tray_and_lift_it_level(world, planner):
+    # Seed 1 is a placement both arms reach (on seed 0 the left arm's way to T_m is refused).
+    heights, tilts = [], []
 
     def watch(k, step, robot):
-        z = world.object_poses()["tray"]["position"][2]
-        start.setdefault("z", z)
-        heights.append(z - start["z"])
+        pose = world.object_poses()["tray"]
+        heights.append(pose["position"][2])
+        tilts.append(tilt_deg(pose["quaternion_xyzw"]))
 
-    result = run_expert_episode(world, "lift_tray", 0, planner=planner, on_step=watch)
-    assert result["sides"] == ["left", "right"]
-    assert max(heights) > 0.03, f"the tray rose only {max(heights) * 100:.1f} cm"
+    result = run_expert_episode(world, "lift_tray", 1, planner=planner, on_step=watch)
+    assert result["sides"] == ["left", "right"] and result["pre_manipulation"] == "hook"
+    assert result["success"], result["status"]
+    assert max(heights) - heights[0] > 0.05 and max(tilts) < 10.0
 
 
 def test_ofa_expert_reports_each_placement_and_fails_when_one_fails(tmp_path):
