@@ -226,7 +226,8 @@ def test_the_hand_focus_crop_holds_the_hand_and_the_object(world, kin, task, see
         object_inside = (target & inside).sum()
         print(f"{task} {side}: box {x1 - x0} px, hand silhouette {silhouette} px, hand inside "
               f"{(hand & inside).sum() / hand.sum():.3f}, object inside {object_inside / target.sum():.3f}")
-        assert hand.sum() > 500 and (hand & inside).sum() == hand.sum()
+        # the tray's hooking hands hang fingers down at its ends and show the camera their edge
+        assert hand.sum() > (200 if name == "tray" else 500) and (hand & inside).sum() == hand.sum()
         assert 1.9 <= (x1 - x0) / silhouette <= 2.6          # the geometry matches what is rendered
         if name == "tray":      # larger than the hand: each crop holds its end of the tray
             assert object_inside >= 0.05 * (x1 - x0) ** 2

@@ -118,7 +118,8 @@ def test_symmetric_objects_get_a_variant_the_arm_reaches():
     q0 = d.initial_configuration()
     for task in ("grasp_cup", "grasp_sanitizer", "lift_tray", "pinch_toy"):
         spec = task_spec(task)
-        for split in ("in", "position"):
+        # the tray's hook grasp does not reach its position-test rectangle (docs/dataset.md)
+        for split in ("in",) if task == "lift_tray" else ("in", "position"):
             for seed in range(6):
                 target = make_scene(task, split, seed).target
                 obj = catalog.get(target.name)
