@@ -127,6 +127,7 @@ class Expert:
         self.task = task_spec(task)
         self.object = load_catalog().get(self.task.object)
         self.program = (programs or load_programs())[self.object.category]
+        self.lift = manipulation_lift(self.object.category)  # world vector the hand lifts by
         self.rng = rng
 
     def pre_manipulation(self, T_object: np.ndarray, kinematics=None) -> PreManipulation:
@@ -141,7 +142,7 @@ class Expert:
     def _program_reach_scorer(self, kinematics):
         from shared.pre_manipulation import UNREACHABLE
 
-        prog, lift = self.program, manipulation_lift(self.object.category)
+        prog, lift = self.program, self.lift
         seed = d.initial_configuration()
 
         def cost(side: str, T_m: np.ndarray) -> float:
@@ -174,14 +175,13 @@ class Expert:
         closure = np.clip(prog.closure + rng.normal(0, prog.jitter_closure, 6),
                           d.POSITION_LOWER[d.hand_slice("right")], d.POSITION_UPPER[d.hand_slice("right")])
         object_tree = self._object_tree(T_object)
-        lift = manipulation_lift(self.object.category)
         # The planner vouches for the unjittered grasp; a jittered one near the edge of the arm's
         # reach may not be followed, and a person then grasps a little differently: draw again,
         # and last take the grasp as planned.
         for attempt in range(1, GRASP_ATTEMPTS + 1):
             # squeeze: press a little further along the palm normal when the hand closes
             squeezed = {s: _translate(grasps[s], grasps[s][:3, 2] * prog.squeeze) for s in pm.sides}
-            lifted = {s: _translate(squeezed[s], lift) for s in pm.sides}
+            lifted = {s: _translate(squeezed[s], self.lift) for s in pm.sides}
             try:
                 arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
                                                  {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides},
