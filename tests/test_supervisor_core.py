@@ -26,6 +26,7 @@ class ScriptedPorts:
         self.services = {"perception", "planner", "robot", "policy"}
         self.calls, self.failures, self.delays, self.held = [], {}, {}, 0
         self.on_call = {}
+        self.robot_mode, self.motion_stopped = "idle", None
 
     def _call(self, name, value):
         self.calls.append(name)
@@ -60,6 +61,22 @@ class ScriptedPorts:
 
     def hold(self):
         self.held += 1
+        self.robot_mode = "holding"
+        if self.motion_stopped is not None:
+            self.motion_stopped.set()
+
+    def execute_on_a_robot(self, transit_s, duration_s):
+        """``execute`` as the robot does it: the request reaches it ``transit_s`` after being
+        sent, then the motion runs for ``duration_s`` unless a hold stops it."""
+        def execute(trajectory, timeout_s):
+            self.calls.append("execute")
+            time.sleep(transit_s)
+            self.motion_stopped, self.robot_mode = threading.Event(), "executing"
+            if self.motion_stopped.wait(duration_s):
+                raise OfaError("trajectory stopped: hold requested", code="execution_stopped")
+            self.robot_mode = "idle"
+            return {"final_error_rad": 0.001}
+        self.execute = execute
 
     def abort_policy(self):
         pass
@@ -173,9 +190,22 @@ def test_missing_service_before_a_stage():
 
 def test_abort_mid_task_holds_the_robot():
     ports = ScriptedPorts()
-    ports.delays["execute"] = 3.0
+    ports.execute_on_a_robot(transit_s=0.0, duration_s=3.0)
     runner = TaskRunner(ports, parse_request({"task": "grasp_cup"}), policies=FAST)
     threading.Timer(0.3, runner.abort).start()
     result = runner.run()
     assert result.get("aborted") and "aborted during MOVE" in result["error"] and ports.held == 1
-    assert "manipulate" not in ports.calls
+    assert "manipulate" not in ports.calls and ports.robot_mode == "holding"
+
+
+def test_an_abort_overtaking_the_execute_request_still_leaves_the_robot_holding():
+    """The abort's hold reaches the robot before the trajectory does: the supervisor holds
+    again once the trajectory has started, rather than leaving the robot moving."""
+    ports = ScriptedPorts()
+    ports.execute_on_a_robot(transit_s=0.7, duration_s=3.0)
+    runner = TaskRunner(ports, parse_request({"task": "grasp_cup"}), policies=FAST)
+    ports.on_call["plan"] = lambda: threading.Timer(0.1, runner.abort).start()
+    result = runner.run()
+    time.sleep(1.0)  # long past the trajectory's arrival
+    assert result.get("aborted") and "aborted during MOVE" in result["error"]
+    assert ports.robot_mode == "holding" and ports.held >= 2

@@ -25,6 +25,10 @@ RETRY_PAUSE_S = 0.5
 # liveliness token is seen to drop; this long a grace lets the failure name the dead service.
 DEATH_GRACE_S = 1.0
 PEER_LOST_CODES = ("no_responder", "timeout")
+# An aborted stage's call may still be on its way (an execute sent just before the abort reaches
+# the robot after the hold): hold again until that call has ended, this many times at most.
+HOLD_TRIES = 5
+HOLD_SETTLE_S = 0.5
 STAGES = ("LOCATE", "POSE", "PRE_MANIPULATION", "PLAN", "MOVE", "MANIPULATE", "VERIFY")
 
 
@@ -44,6 +48,14 @@ STAGE_POLICIES: dict[str, StagePolicy] = {
     "MANIPULATE": StagePolicy(120.0, 0, ("policy", "robot")),
     "VERIFY": StagePolicy(20.0, 0, ("perception",)),
 }
+
+
+def _ended_within(future: Future, seconds: float) -> bool:
+    try:
+        future.exception(timeout=seconds)
+    except TimeoutError:
+        return False
+    return True
 
 
 class TaskFailed(OfaError):
@@ -141,6 +153,7 @@ class TaskRunner:
         self.stages: list[StageRecord] = []
         self.t0 = time.monotonic()
         self.current: str | None = None
+        self.in_flight: Future | None = None   # the running stage's call
 
     # ------------------------------------------------------------------ control
     def abort(self) -> None:
@@ -175,7 +188,7 @@ class TaskRunner:
                 result["error"] = f"verify: {verdict.get('detail', 'the task did not succeed')}"
         except TaskAborted as exc:
             result.update(error=exc.message, aborted=True)
-            self._safe_hold()
+            self._safe_hold(until_the_call_ends=True)
         except TaskFailed as exc:
             result.update(error=exc.message, failed_stage=exc.details.get("stage"))
             self._safe_hold()
@@ -190,14 +203,20 @@ class TaskRunner:
             return self.verify_fn(self.request, pose, manip, self.ports)
         return {"success": bool(manip.get("success")), "detail": "reported by the policy"}
 
-    def _safe_hold(self) -> None:
-        try:
-            if "robot" in self.ports.alive():
-                self.ports.hold()
-            if "policy" in self.ports.alive():
-                self.ports.abort_policy()
-        except Exception:
-            pass  # the failure is already being reported; holding is best effort
+    def _safe_hold(self, until_the_call_ends: bool = False) -> None:
+        """Hold the robot and stop the policy. After an abort the stage's call is to a live
+        service and will end once the hold reaches it; a failed stage's call may never end."""
+        for _ in range(HOLD_TRIES if until_the_call_ends else 1):
+            try:
+                if "robot" in self.ports.alive():
+                    self.ports.hold()
+                if "policy" in self.ports.alive():
+                    self.ports.abort_policy()
+            except Exception:
+                pass  # the failure is already being reported; holding is best effort
+            call = self.in_flight
+            if call is None or _ended_within(call, HOLD_SETTLE_S):
+                return
 
     def stage(self, name: str, fn: Callable[[], Any], describe: Callable[[Any], str] = lambda r: "") -> Any:
         """Run one stage with its timeout, retries, abort and liveliness checks."""
@@ -243,6 +262,7 @@ class TaskRunner:
             except BaseException as exc:  # handed to the watching thread
                 future.set_exception(exc)
 
+        self.in_flight = future
         threading.Thread(target=work, name=f"stage:{name}", daemon=True).start()
         deadline = time.monotonic() + policy.timeout_s
         while True:
