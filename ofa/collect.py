@@ -75,6 +75,21 @@ def _rows(poses: dict) -> np.ndarray:
     return np.array([np.concatenate(pose_from_transform(poses[s])) for s in d.SIDES])
 
 
+def planner_paths(bus: Bus, object_name: str, pose: dict):
+    """The demonstrator's fallback arrival (``ofa.expert.CollisionFreePath``) from the planner
+    service: a collision-free path for one arm to a joint goal, in the world its camera sees
+    with the object's model (at ``pose``) in it."""
+    def path(side: str, q_start: np.ndarray, q_goal: np.ndarray) -> np.ndarray:
+        request = {"joints": {side: [float(v) for v in q_goal]}, "start": [float(v) for v in q_start],
+                   "object": object_name, "position": pose["position"], "quaternion_xyzw": pose["quaternion_xyzw"]}
+        try:
+            return np.array(bus.query(bus.keys.planner_plan, request, timeout=WAIT_S).position)
+        except OfaError as exc:
+            raise ValueError(exc.message) from exc
+
+    return path
+
+
 def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, split: str, kin: RobotKinematics,
                    seq_base: int, keep_failures: bool) -> dict:
     """One attempt: reset, plan, stream, record; saves the episode when it succeeded."""
@@ -93,7 +108,8 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     reachable = [c for c in reply["candidates"] if c.get("reachable")]
     if not reachable:
         raise ValueError(f"the planner finds no reachable pre-manipulation pose: {reply['candidates'][0].get('reason')}")
-    steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin, PreManipulation.from_json(reachable[0]))
+    steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin, PreManipulation.from_json(reachable[0]),
+                            planner_paths(bus, spec.object, truth))
     start_palms = {s: transform_from_pose(recorder.latest_state.palm_poses[i, :3], recorder.latest_state.palm_poses[i, 3:])
                    for i, s in enumerate(d.SIDES)}
     pre_manipulation = _rows({s: pm.poses.get(s, start_palms[s]) for s in d.SIDES})

@@ -7,7 +7,9 @@ and the object somewhere in the task's collection rectangle. The expert
    object's pose) along a smooth, slightly different path each time (phase 0) — planned in joint
    space (a person's arm does not move in straight lines, and a joint-space path never asks the
    servo's local IK to jump between arm configurations), kept off the table and clear of the
-   object, and streamed as the palm poses it passes through — then
+   object, and streamed as the palm poses it passes through. Where no such path exists (an arm
+   that must swing far round, as for the tray's ends), the hand follows the planner's
+   collision-free path to the same arm configuration instead — then
 2. **manipulates** from T_m: approaches the grasp along the palm normal, closes the hand,
    lifts (by its category's ``shared.pre_manipulation.manipulation_lift``, which the planner
    guarantees is reachable from T_m) and holds (phase 1). This end trajectory is the same
@@ -25,6 +27,7 @@ import json
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -47,6 +50,14 @@ ARRIVAL_SPEED = 0.4        # of the joint velocity limits, at most, on the way t
 ARRIVAL_RAISE = 0.08      # m the palm rises over the higher end of the arrival where a straight joint path dips
 ARRIVAL_OBJECT_CLEARANCE = 0.01  # m the arm and hand keep from the object on the way (or what they keep at the end)
 OBJECT_POINTS = 4000             # surface points of the object model the arrival is checked against
+PLANNED_ARRIVAL_GOALS = 2        # arm configurations at T_m the planner is asked for a path to, at most
+PLANNED_ARRIVAL_TRIES = 2        # planner calls per configuration (its paths are random)
+SERVO_TRACKING_TOLERANCE = 0.2   # rad the servo's IK may stray from a planned joint path
+
+# (side, q_start (24,), q_goal (6,): that arm's joints) → (K, 6) collision-free joint waypoints
+# ending at q_goal, or ValueError. ``ofa.rollout.planner_paths`` (in process) and
+# ``ofa.collect`` (the planner service) provide one.
+CollisionFreePath = Callable[[str, np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -161,9 +172,11 @@ class Expert:
 
         return cost
 
-    def plan(self, T_object: np.ndarray, q_start: np.ndarray, kinematics,
-             pm: PreManipulation | None = None) -> tuple[list[ExpertStep], PreManipulation]:
-        """Steps from the joint configuration ``q_start`` to the end of the hold."""
+    def plan(self, T_object: np.ndarray, q_start: np.ndarray, kinematics, pm: PreManipulation | None = None,
+             collision_free: CollisionFreePath | None = None) -> tuple[list[ExpertStep], PreManipulation]:
+        """Steps from the joint configuration ``q_start`` to the end of the hold; with
+        ``collision_free``, the planner's path is the arrival where no joint-space path of the
+        demonstrator's own is clear."""
         pm = pm or self.pre_manipulation(T_object, kinematics)
         start_palms = {s: kinematics.frame_pose(q_start, d.palm_frame(s)) for s in d.SIDES}
         start_hands = np.stack([q_start[d.hand_slice(s)] for s in d.SIDES])
@@ -185,7 +198,7 @@ class Expert:
             try:
                 arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
                                                  {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides},
-                                                 object_tree)
+                                                 object_tree, collision_free)
                 break
             except ValueError:
                 if attempt == GRASP_ATTEMPTS:
@@ -224,21 +237,24 @@ class Expert:
         return cKDTree(local @ T_object[:3, :3].T + T_object[:3, 3])
 
     def _arrival(self, kinematics, q_start: np.ndarray, pm: PreManipulation, n: int, speed: float, then: dict,
-                 object_tree: cKDTree | None = None):
+                 object_tree: cKDTree | None = None, collision_free: CollisionFreePath | None = None):
         """The way to T_m: a min-jerk joint-space path to a pose above T_m, bent through a random
         via point (the shoulder and elbow swing a little differently each time), then straight
         down onto T_m. Lower starts of the descent are tried when the higher ones are out of
         reach or bring the palm too near the table on the way."""
         prog = self.program
         problems = []
-        for height in (prog.descend, prog.descend / 2, 0.0):
+        tries = [(h, None) for h in (prog.descend, prog.descend / 2, 0.0)]
+        if collision_free is not None:
+            tries.append((prog.descend, collision_free))   # the last resort: the planner's way
+        for height, planned in tries:
             above = {s: _translate(pm.poses[s], np.array([0.0, 0.0, height])) for s in pm.sides}
             # what follows the arrival, densely: the arm must follow it without a wrist flip
             follow = {s: _dense([above[s], *then[s]]) for s in pm.sides}
             try:
-                path = self._joint_path(kinematics, q_start, pm.sides, above, n, follow, object_tree)
+                path = self._joint_path(kinematics, q_start, pm.sides, above, n, follow, object_tree, planned)
             except ValueError as exc:
-                problems.append(f"{height * 100:.0f} cm above T_m: {exc}")
+                problems.append(f"{height * 100:.0f} cm above T_m{' (planned)' if planned else ''}: {exc}")
                 continue
             frames = self._frames(prog.descend_s / speed) if height > 0 else 0
             descent = {s: _pose_path(above[s], pm.poses[s], frames) if frames else [] for s in pm.sides}
@@ -246,19 +262,25 @@ class Expert:
         raise ValueError("the demonstrator cannot reach T_m: " + "; ".join(problems))
 
     def _joint_path(self, kinematics, q_start: np.ndarray, sides, goals: dict, n: int,
-                    then: dict | None = None, object_tree: cKDTree | None = None) -> dict[str, list]:
+                    then: dict | None = None, object_tree: cKDTree | None = None,
+                    collision_free: CollisionFreePath | None = None) -> dict[str, list]:
         """Per arm: palm poses along a min-jerk joint-space path from ``q_start`` to an IK
         solution for ``goals[side]``, bent through a random via point. Of the arm's IK solutions
         (from the start, the initial pose and a fixed set of other seeds), the nearest one whose
         path keeps the palm off the table and the arm and hand clear of the object
         (``object_tree``: its surface points), and from which the poses in ``then[side]`` (what
-        the hand does next) stay in reach, is taken."""
+        the hand does next) stay in reach, is taken. With ``collision_free``, the arm follows the
+        planner's path to the nearest such solutions instead (the planner checks the table and
+        the object; the palm may pass nearer the table than ARRIVAL_CLEARANCE)."""
         palms = {}
         for side in sides:
             arm = d.arm_slice(side)
             solutions = self._goal_configurations(kinematics, side, goals[side], q_start, (then or {}).get(side, ()))
             if not solutions:
                 raise ValueError(f"no IK for the {side} hand from which the manipulation stays in reach")
+            if collision_free is not None:
+                palms[side] = self._planned_arm_path(kinematics, side, q_start, solutions, n, collision_free, object_tree)
+                continue
             found = None
             for q_goal in solutions:
                 # straight in joint space, else through a configuration with the palm raised
@@ -287,25 +309,56 @@ class Expert:
         n_max = max(len(poses) for poses in palms.values())
         return {side: poses + [poses[-1]] * (n_max - len(poses)) for side, poses in palms.items()}
 
+    @classmethod
+    def _planned_arm_path(cls, kinematics, side: str, q_start: np.ndarray, solutions, n: int,
+                          collision_free: CollisionFreePath, object_tree: cKDTree | None) -> list[np.ndarray]:
+        """Palm poses along the planner's collision-free path to the nearest of ``solutions``
+        it finds one to, in min-jerk time."""
+        arm, problems = d.arm_slice(side), []
+        for q_goal in solutions[:PLANNED_ARRIVAL_GOALS]:
+            for _ in range(PLANNED_ARRIVAL_TRIES):
+                try:
+                    waypoints = np.asarray(collision_free(side, q_start, q_goal[arm]), dtype=np.float64)
+                except ValueError as exc:
+                    problems.append(str(exc))
+                    break
+                path = cls._waypoint_path(q_start, waypoints, arm, n)
+                poses = [kinematics.frame_pose(q, d.palm_frame(side)) for q in path]
+                if not _clear_of_object(side, path, object_tree):
+                    problems.append("its path passes too near the object")
+                elif not _servo_follows(kinematics, side, q_start, path, poses):
+                    problems.append("the servo cannot follow its path (it passes the wrist singularity)")
+                else:
+                    return poses
+        raise ValueError(f"the planner finds no way for the {side} arm: " + "; ".join(problems))
+
+    @staticmethod
+    def _waypoint_path(q_start, waypoints: np.ndarray, arm: slice, n: int) -> np.ndarray:
+        """(n', 24) configurations along the joint-space polyline ``q_start`` → ``waypoints``
+        (each segment collision-checked by the planner) in min-jerk time, stretched as
+        :meth:`_arm_path`."""
+        points = np.vstack([q_start[arm], waypoints])
+        lengths = np.linalg.norm(np.diff(points, axis=0), axis=1)
+        points = np.vstack([points[:1], points[1:][lengths > 1e-9]])
+        arc = np.concatenate([[0.0], np.cumsum(lengths[lengths > 1e-9])])
+        return _stretched(q_start, arm, n, lambda u: np.stack(
+            [np.interp(u * arc[-1], arc, points[:, j]) for j in range(points.shape[1])], axis=1))
+
     @staticmethod
     def _arm_path(q_start, q_goal, control, bend, arm: slice, n: int) -> np.ndarray:
         """(n', 24) configurations from (excluded) ``q_start`` to ``q_goal`` in min-jerk time,
         straight in joint space or along the quadratic Bezier curve with ``control``, plus the
         ``bend``; n' >= n frames, more where the arm's joints would pass ARRIVAL_SPEED of their
         velocity limit."""
-        while True:
-            u = _min_jerk(n + 1)[1:, None]
-            path = np.repeat(q_start[None], n, axis=0)
+        def arm_path(u):
+            u = u[:, None]
             if control is None:
-                path[:, arm] = q_start[arm] + u * (q_goal[arm] - q_start[arm])
+                q = q_start[arm] + u * (q_goal[arm] - q_start[arm])
             else:   # the quadratic Bezier curve through `via` at its middle
-                path[:, arm] = (1 - u) ** 2 * q_start[arm] + 2 * u * (1 - u) * control + u ** 2 * q_goal[arm]
-            path[:, arm] += np.sin(np.pi * u) * bend
-            speed = np.max(np.abs(np.diff(np.vstack([q_start[None], path])[:, arm], axis=0)), axis=0) * FPS
-            ratio = float(np.max(speed / (ARRIVAL_SPEED * d.VELOCITY_LIMIT[arm])))
-            if ratio <= 1.0:
-                return path
-            n = int(np.ceil(n * ratio))
+                q = (1 - u) ** 2 * q_start[arm] + 2 * u * (1 - u) * control + u ** 2 * q_goal[arm]
+            return q + np.sin(np.pi * u) * bend
+
+        return _stretched(q_start, arm, n, arm_path)
 
     @staticmethod
     def _raised_via(kinematics, side: str, q_start: np.ndarray, q_goal: np.ndarray) -> np.ndarray | None:
@@ -361,6 +414,35 @@ class Expert:
         T = _translate(T, np.clip(rng.normal(0, prog.jitter_position, 3), -2 * prog.jitter_position, 2 * prog.jitter_position))
         angle = np.radians(np.clip(rng.normal(0, prog.jitter_angle_deg, 3), -2 * prog.jitter_angle_deg, 2 * prog.jitter_angle_deg))
         return _rotate(T, angle)
+
+
+def _stretched(q_start: np.ndarray, arm: slice, n: int, arm_path: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """(n', 24) configurations: ``q_start`` with the arm along ``arm_path(u)`` (u in (0, 1],
+    min-jerk spaced, start excluded), n' >= n frames, more where the arm's joints would pass
+    ARRIVAL_SPEED of their velocity limit."""
+    while True:
+        path = np.repeat(q_start[None], n, axis=0)
+        path[:, arm] = arm_path(_min_jerk(n + 1)[1:])
+        speed = np.max(np.abs(np.diff(np.vstack([q_start[None], path])[:, arm], axis=0)), axis=0) * FPS
+        ratio = float(np.max(speed / (ARRIVAL_SPEED * d.VELOCITY_LIMIT[arm])))
+        if ratio <= 1.0:
+            return path
+        n = int(np.ceil(n * ratio))
+
+
+def _servo_follows(kinematics, side: str, q_start: np.ndarray, path: np.ndarray, poses) -> bool:
+    """Whether the robot's servo, solving IK for each palm pose seeded from the last solution,
+    stays on the joint ``path``. A planned path may linger by the wrist singularity, where the
+    servo's IK drifts to another split of joints 4 and 6 and on to a joint limit."""
+    from services.robot.controller import SERVO_IK
+
+    arm, q = d.arm_slice(side), np.array(q_start, dtype=np.float64)
+    for q_path, T in zip(path, poses):
+        result = kinematics.solve_ik(side, T, q, frame=d.palm_frame(side), options=SERVO_IK)
+        if not result.success or np.max(np.abs(result.q[arm] - q_path[arm])) > SERVO_TRACKING_TOLERANCE:
+            return False
+        q = result.q
+    return True
 
 
 @cache

@@ -66,6 +66,21 @@ def planner_pre_manipulation(planner, world: SimWorld, task: str, T_object: np.n
     return reachable[0].pose
 
 
+def planner_paths(planner, object_name: str, T_object: np.ndarray):
+    """The demonstrator's fallback arrival (``ofa.expert.CollisionFreePath``) from a local
+    Planner: its collision-free path for one arm to a joint goal, in the world it last saw with
+    the object's model in it."""
+    from services.planner.core import JointGoal, PlanningError
+
+    def path(side: str, q_start: np.ndarray, q_goal: np.ndarray) -> np.ndarray:
+        try:
+            return np.array(planner.plan(JointGoal({side: q_goal}, object_name, T_object), q_start).path)
+        except PlanningError as exc:
+            raise ValueError(exc.message) from exc
+
+    return path
+
+
 def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in", placement=None,
                        on_step=None, planner=None, programs=None) -> dict:
     """Reset, plan and execute one demonstration; returns success and what happened. With a
@@ -78,7 +93,8 @@ def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in",
     gt = world.object_poses()[expert.object.name]
     T_object = transform_from_pose(gt["position"], gt["quaternion_xyzw"])
     pm = planner_pre_manipulation(planner, world, task, T_object) if planner is not None else None
-    steps, pm = expert.plan(T_object, world.joint_state()[0], robot.kinematics, pm)
+    paths = planner_paths(planner, expert.object.name, T_object) if planner is not None else None
+    steps, pm = expert.plan(T_object, world.joint_state()[0], robot.kinematics, pm, paths)
     detector = SuccessDetector.for_task(task, gt["position"], gt["quaternion_xyzw"])
     status = None
     for k, step in enumerate(steps):

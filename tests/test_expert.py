@@ -36,7 +36,7 @@ def planner():
 # a little under what `ofa expert TASK --episodes 30` measured (docs/dataset.md), so a change
 # that breaks a grasp fails here.
 EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 3, "hold_scanner": 2, "take_mug": 4,
-                "lift_tray": 1}
+                "lift_tray": 3}
 
 
 @pytest.mark.parametrize("task", sorted(EXPERT_FLOOR))
@@ -123,7 +123,7 @@ def test_an_arrival_that_sweeps_through_the_object_is_refused():
 
 
 def test_both_hands_hook_the_tray_and_lift_it_level(world, planner):
-    # Seed 1 is a placement both arms reach (on seed 0 the left arm's way to T_m is refused).
+    # Seed 1: both arms reach their T_m along the demonstrator's own joint-space paths.
     heights, tilts = [], []
 
     def watch(k, step, robot):
@@ -135,6 +135,28 @@ def test_both_hands_hook_the_tray_and_lift_it_level(world, planner):
     assert result["sides"] == ["left", "right"] and result["pre_manipulation"] == "hook"
     assert result["success"], result["status"]
     assert max(heights) - heights[0] > 0.05 and max(tilts) < 10.0
+
+
+def test_where_no_joint_space_arrival_is_clear_the_planners_path_is_taken(world, planner):
+    """Tray seed 0: the left arm must swing its shoulder round, and every min-jerk joint path
+    there dips the palm to the table. The planner's collision-free path gets it to T_m."""
+    from ofa.rollout import planner_paths, planner_pre_manipulation
+    from shared.geometry import transform_from_pose
+    from shared.objects.scenes import make_scene
+
+    world.reset(make_scene("lift_tray", "in", 0))
+    truth = world.object_poses()["tray"]
+    T_object = transform_from_pose(truth["position"], truth["quaternion_xyzw"])
+    pm = planner_pre_manipulation(planner, world, "lift_tray", T_object)
+    q_start, kinematics = world.joint_state()[0], RobotKinematics()
+    with pytest.raises(ValueError, match="cannot reach T_m"):
+        Expert("lift_tray", np.random.default_rng(0)).plan(T_object, q_start, kinematics, pm)
+    steps, _ = Expert("lift_tray", np.random.default_rng(0)).plan(T_object, q_start, kinematics, pm,
+                                                                 planner_paths(planner, "tray", T_object))
+    first_approach = next(s for s in steps if s.segment == "approach")
+    for side in ("left", "right"):
+        np.testing.assert_allclose(first_approach.poses[d.SIDES.index(side), :3], pm.poses[side][:3, 3], atol=0.01)
+    assert all(s.phase == 0 for s in steps[:steps.index(first_approach)])
 
 
 def test_ofa_expert_reports_each_placement_and_fails_when_one_fails(tmp_path):

@@ -77,6 +77,11 @@ def test_the_node_plans_through_the_router(node, bus, capture):
     assert again.info["world"]["target"] == "cup"
     joints = bus.query(keys.planner_plan, {"joints": {"right": info["goal_joints"]}, "start": list(q)}, timeout=30)
     np.testing.assert_allclose(joints.position[-1], info["goal_joints"], atol=1e-9)
+    assert joints.info["world"]["target"] is None
+    # a joint goal naming the object plans with its model in the world, as a palm goal does
+    named = bus.query(keys.planner_plan, {"joints": {"right": info["goal_joints"]}, "start": list(q), **request}, timeout=30)
+    np.testing.assert_allclose(named.position[-1], info["goal_joints"], atol=1e-9)
+    assert named.info["world"]["target"] == "cup"
 
 
 def test_bad_requests_get_clear_errors(node, bus, capture):

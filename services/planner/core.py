@@ -96,9 +96,12 @@ class PoseGoal:
 
 @dataclass(frozen=True)
 class JointGoal:
-    """Reach explicit joint positions of the moving arms."""
+    """Reach explicit joint positions of the moving arms; with the target object (as for a
+    PoseGoal), its model replaces its voxels in the world."""
 
     joints: dict                       # side → (6,)
+    name: str | None = None
+    T_object: np.ndarray | None = None
 
 
 def _limit_room(q: np.ndarray, sides) -> float:
@@ -588,7 +591,7 @@ class Planner:
         started = time.perf_counter()
         timings: dict[str, float] = {}
         q_start = self._checked_start(q_start)
-        target_name, T_object = ((goal.name, goal.T_object) if isinstance(goal, (ObjectGoal, PoseGoal))
+        target_name, T_object = ((goal.name, goal.T_object) if isinstance(goal, (ObjectGoal, PoseGoal, JointGoal))
                                  and goal.name is not None and goal.T_object is not None else (None, None))
         env = self.environment(target_name, T_object)
         t0 = time.perf_counter()

@@ -16,7 +16,7 @@ Explicit goals for `planner/plan` instead of an object:
     {"palm": {"right": {"position": [...], "quaternion_xyzw": [...]}}}     # or "wrist"
     {"joints": {"right": [6 values], "left": [6 values]}}
 
-A palm (or wrist) goal near an object should name it too ("object", "position",
+A palm, wrist or joint goal near an object should name it too ("object", "position",
 "quaternion_xyzw" as above): its model then replaces its voxels, which would otherwise be
 obstacles right where the hand is going.
 
@@ -132,14 +132,14 @@ def plan_goal(data: dict):
     value = data[kind]
     if not isinstance(value, dict) or not value or not set(value) <= set(d.SIDES):
         raise RequestError(f'"{kind}" must map "left" and/or "right" to a goal, got {value!r}')
-    if kind == "joints":
-        return JointGoal({side: _numbers(v, 6, f"joints.{side}") for side, v in value.items()})
-    poses = {side: pose_matrix(v, f"{kind}.{side}") for side, v in value.items()}
+    target = None
     if data.get("object") is not None and "position" in data:
         # The target too: its model, not its voxels, in the world (as for an object goal).
         target = object_goal({k: data[k] for k in ("object", "position", "quaternion_xyzw", "category") if k in data})
-        return PoseGoal(poses, frame=kind, name=target.name, T_object=target.T_object)
-    return PoseGoal(poses, frame=kind)
+    named = {} if target is None else {"name": target.name, "T_object": target.T_object}
+    if kind == "joints":
+        return JointGoal({side: _numbers(v, 6, f"joints.{side}") for side, v in value.items()}, **named)
+    return PoseGoal({side: pose_matrix(v, f"{kind}.{side}") for side, v in value.items()}, frame=kind, **named)
 
 
 def visualize_options(data: dict) -> dict:
