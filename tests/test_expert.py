@@ -153,10 +153,10 @@ def test_where_no_joint_space_arrival_is_clear_the_planners_path_is_taken(world,
         Expert("lift_tray", np.random.default_rng(0)).plan(T_object, q_start, kinematics, pm)
     steps, _ = Expert("lift_tray", np.random.default_rng(0)).plan(T_object, q_start, kinematics, pm,
                                                                  planner_paths(planner, "tray", T_object))
-    first_approach = next(s for s in steps if s.segment == "approach")
+    k = next(k for k, s in enumerate(steps) if s.segment == "approach")
     for side in ("left", "right"):
-        np.testing.assert_allclose(first_approach.poses[d.SIDES.index(side), :3], pm.poses[side][:3, 3], atol=0.01)
-    assert all(s.phase == 0 for s in steps[:steps.index(first_approach)])
+        np.testing.assert_allclose(steps[k].poses[d.SIDES.index(side), :3], pm.poses[side][:3, 3], atol=0.01)
+    assert all(s.phase == 0 for s in steps[:k])
 
 
 def test_ofa_expert_reports_each_placement_and_fails_when_one_fails(tmp_path):
