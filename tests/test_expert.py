@@ -36,7 +36,7 @@ def planner():
 # a little under what `ofa expert TASK --episodes 30` measured (docs/dataset.md), so a change
 # that breaks a grasp fails here.
 EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 3, "hold_scanner": 2, "take_mug": 4,
-                "lift_tray": 3}
+                "lift_tray": 3, "pinch_toy": 4}
 
 
 @pytest.mark.parametrize("task", sorted(EXPERT_FLOOR))
