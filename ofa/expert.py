@@ -241,7 +241,8 @@ class Expert:
         """The way to T_m: a min-jerk joint-space path to a pose above T_m, bent through a random
         via point (the shoulder and elbow swing a little differently each time), then straight
         down onto T_m. Lower starts of the descent are tried when the higher ones are out of
-        reach or bring the palm too near the table on the way."""
+        reach or bring the palm too near the table on the way; with ``collision_free``, the
+        planner's path to the highest start is the last resort."""
         prog = self.program
         problems = []
         tries = [(h, None) for h in (prog.descend, prog.descend / 2, 0.0)]
@@ -339,8 +340,9 @@ class Expert:
         :meth:`_arm_path`."""
         points = np.vstack([q_start[arm], waypoints])
         lengths = np.linalg.norm(np.diff(points, axis=0), axis=1)
-        points = np.vstack([points[:1], points[1:][lengths > 1e-9]])
-        arc = np.concatenate([[0.0], np.cumsum(lengths[lengths > 1e-9])])
+        moves = lengths > 1e-9   # repeated waypoints would make the arc length non-increasing
+        points = np.vstack([points[:1], points[1:][moves]])
+        arc = np.concatenate([[0.0], np.cumsum(lengths[moves])])
         return _stretched(q_start, arm, n, lambda u: np.stack(
             [np.interp(u * arc[-1], arc, points[:, j]) for j in range(points.shape[1])], axis=1))
 
