@@ -118,6 +118,36 @@ def test_tracking_refines_from_the_last_pose(rig, perception):
     assert "track" in detection.timing_ms
 
 
+def test_a_pinched_object_is_tracked_through_the_lift_between_two_sightings(perception):
+    """The verify stage samples the pose about once a second. Between the sighting at the
+    grasp and the next one the duck rises 8 cm, pinched between finger tips that hide most of
+    it: the track starts from the last pose carried with the palm."""
+    from ofa.rollout import run_expert_episode
+    from services.sim.world import SimWorld
+    from shared.geometry import transform_from_pose
+    from shared.messages import CameraFrame
+
+    world, sightings = SimWorld(), {}
+
+    def on_step(k, step, robot):
+        if step.segment in ("close", "hold") and step.segment not in sightings:
+            image, toy = world.render_camera("left"), world.object_poses()["toy"]
+            frame = CameraFrame("left", k, world.time, image.rgb, image.depth, image.K, image.T_world_camera)
+            sightings[step.segment] = (frame, world.joint_state()[0],
+                                       transform_from_pose(toy["position"], toy["quaternion_xyzw"]))
+
+    try:
+        assert run_expert_episode(world, "pinch_toy", 0, on_step=on_step)["success"]
+    finally:
+        world.close()
+    (_, joints_then, T_then), (frame, joints_now, T_now) = sightings["close"], sightings["hold"]
+    assert T_now[2, 3] - T_then[2, 3] > 0.05
+    detection = perception.track(frame, "toy", T_then, joints_now, joints_last=joints_then)
+    assert np.linalg.norm(detection.T_world_object[:3, 3] - T_now[:3, 3]) < 0.005
+    with pytest.raises(ObjectNotFound):  # from the table pose alone it is lost
+        perception.track(frame, "toy", T_then, joints_now)
+
+
 def test_backend_folder_errors_are_clear(tmp_path):
     with pytest.raises(BackendUnavailable, match="no backend folder"):
         load_backend(tmp_path / "missing")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -126,6 +127,8 @@ class Perception:
         self.confidence_model = confidence_model or load_confidence_model()
         self.catalog = load_catalog()
         self._cache: tuple | None = None
+        self._palm_kinematics = None
+        self._palm_lock = threading.Lock()              # pinocchio's Data is not thread-safe
 
     # --- names --------------------------------------------------------------------------------
 
@@ -237,12 +240,14 @@ class Perception:
         and refines the pose."""
         return self.locate(frame, name, joints)
 
-    def track(self, frame, name: str, T_last, joints=None, min_score: float = 0.5) -> Detection:
+    def track(self, frame, name: str, T_last, joints=None, min_score: float = 0.5,
+              joints_last=None) -> Detection:
         """Refine the last pose (4x4, world) at camera rate: 6-DoF ICP on the points near it,
         no plane assumption. When the object is not near its last pose any more, it is looked
-        for in each hand (a grasped object travels with the palm: the search starts from the
-        last pose carried to the palm), and only then by the full search on the table
-        (`pose`), which fails for an object that is no longer on the table."""
+        for in each hand: a grasped object travels with the palm, so the search starts from the
+        last pose moved rigidly with each palm since then (`joints_last`, the joints when it was
+        seen), then from the last pose put in front of each palm. Only then comes the full
+        search on the table (`pose`), which fails for an object that is no longer on it."""
         model = self.model(name)
         t0 = time.perf_counter()
         T_last = np.asarray(T_last, dtype=np.float64)
@@ -252,7 +257,7 @@ class Perception:
         points = world_points(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
         valid = depth.reshape(-1) > 0
         view = View(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
-        for T_start in self._track_starts(model, T_last, joints):
+        for T_start in self._track_starts(model, T_last, joints, joints_last):
             detection = self._track_from(model, frame, view, points, valid, T_start, joints, min_score, t0)
             if detection is not None:
                 return detection
@@ -260,26 +265,36 @@ class Perception:
         detection.timing_ms["track_lost"] = (time.perf_counter() - t0) * 1e3
         return detection
 
-    def _track_starts(self, model: ObjectModel, T_last: np.ndarray, joints) -> list[np.ndarray]:
-        """The last pose, then the last pose moved to in front of each palm."""
+    def _track_starts(self, model: ObjectModel, T_last: np.ndarray, joints, joints_last=None) -> list[np.ndarray]:
+        """The last pose; then, per palm, the last pose carried rigidly by the palm's motion
+        since it was seen (a grasp keeps the object where the fingers hold it, e.g. pinched
+        between finger tips); then the last pose put in front of each palm (a grasp that
+        began after the last sighting)."""
         starts = [T_last]
         if joints is None:
             return starts
-        from shared.robot import description as d
-
-        from shared.robot.kinematics import RobotKinematics
-
-        if getattr(self, "_palm_kinematics", None) is None:
-            self._palm_kinematics = RobotKinematics()  # its own pinocchio Data (the mask has one)
+        palms = self._palm_poses(joints)
+        if joints_last is not None:
+            palms_then = self._palm_poses(joints_last)
+            for side, palm in palms.items():
+                starts.append(palm @ np.linalg.inv(palms_then[side]) @ T_last)
         centre = T_last[:3, :3] @ np.array([0.0, 0.0, model.height / 2]) + T_last[:3, 3]
-        palms = self._palm_kinematics.frame_poses(np.asarray(joints, dtype=np.float64),
-                                                  [d.palm_frame(s) for s in d.SIDES])
         for palm in palms.values():
             held = palm[:3, 3] + palm[:3, 2] * (model.radius + 0.01)  # in front of the palm
             T = T_last.copy()
             T[:3, 3] += held - centre
             starts.append(T)
         return starts
+
+    def _palm_poses(self, joints) -> dict[str, np.ndarray]:
+        from shared.robot import description as d
+        from shared.robot.kinematics import RobotKinematics
+
+        with self._palm_lock:
+            if self._palm_kinematics is None:
+                self._palm_kinematics = RobotKinematics()  # its own pinocchio Data (the mask has one)
+            return self._palm_kinematics.frame_poses(np.asarray(joints, dtype=np.float64),
+                                                     [d.palm_frame(s) for s in d.SIDES])
 
     def _track_from(self, model, frame, view, points, valid, T_start, joints, min_score, t0) -> Detection | None:
         reach = model.diameter / 2 + 0.03

@@ -58,7 +58,7 @@ class PerceptionNode(Service):
         self._frame: CameraFrame | None = None
         self._frame_received = 0.0
         self._joints: np.ndarray | None = None
-        self._last: dict[str, np.ndarray] = {}
+        self._last: dict[str, tuple] = {}      # object -> (its last pose, the joints then)
         self.frames = 0
         self.queries = 0
 
@@ -131,12 +131,13 @@ class PerceptionNode(Service):
         t0 = time.perf_counter()
         want_track = kind == "pose" and bool(request.value.get("track")) and model.name in self._last
         if want_track:
-            detection = self.core.track(frame, model.name, self._last[model.name], joints)
+            T_last, joints_then = self._last[model.name]
+            detection = self.core.track(frame, model.name, T_last, joints, joints_last=joints_then)
         elif kind == "locate":
             detection = self.core.locate(frame, model.name, joints)
         else:
             detection = self.core.pose(frame, model.name, joints)
-        self._last[model.name] = detection.T_world_object
+        self._last[model.name] = (detection.T_world_object, joints)
         result = self._result(detection, frame, kind, rle=kind == "locate")
         result["timing_ms"]["query"] = (time.perf_counter() - t0) * 1e3
         result["timing_ms"] = {k: round(float(v), 3) for k, v in result["timing_ms"].items()}
