@@ -46,13 +46,14 @@ FPS = 15
 ARRIVAL_CLEARANCE = 0.05   # m the palm stays above the table on the way to T_m
 ARRIVAL_ATTEMPTS = 6
 GRASP_ATTEMPTS = 4         # jittered grasps drawn before the unjittered one, when the arm cannot follow one
-ARRIVAL_SPEED = 0.4        # of the joint velocity limits, at most, on the way to T_m
+JOINT_SPEED = 0.4          # of the joint velocity limits, at most, anywhere in a demonstration
 ARRIVAL_RAISE = 0.08      # m the palm rises over the higher end of the arrival where a straight joint path dips
 ARRIVAL_OBJECT_CLEARANCE = 0.01  # m the arm and hand keep from the object on the way (or what they keep at the end)
 OBJECT_POINTS = 4000             # surface points of the object model the arrival is checked against
 PLANNED_ARRIVAL_GOALS = 2        # arm configurations at T_m the planner is asked for a path to, at most
 PLANNED_ARRIVAL_TRIES = 2        # planner calls per configuration (its paths are random)
 SERVO_TRACKING_TOLERANCE = 0.2   # rad the servo's IK may stray from a planned joint path
+MAX_PACED_FRAMES = 4 * FPS       # the slowest a move after the arrival is drawn out to
 
 # (side, q_start (24,), q_goal (6,): that arm's joints) → (K, 6) collision-free joint waypoints
 # ending at q_goal, or ValueError. ``ofa.rollout.planner_paths`` (in process) and
@@ -205,15 +206,23 @@ class Expert:
                     raise
                 planned = attempt == GRASP_ATTEMPTS - 1
                 grasps = {s: pm.grasps[s] if planned else self._jittered_grasp(pm.grasps[s]) for s in pm.sides}
-        segments = [
-            ("arrive", 0, arrival, None),
-            ("descend", 0, descent, prog.preshape),
-            ("approach", 1, {s: _pose_path(pm.poses[s], grasps[s], self._frames(prog.approach_s / speed)) for s in pm.sides}, prog.preshape),
-            ("close", 1, {s: _pose_path(grasps[s], squeezed[s], self._frames(prog.close_s / speed)) for s in pm.sides}, closure),
-            ("settle", 1, {s: [squeezed[s]] * self._frames(prog.settle_s) for s in pm.sides}, closure),
-            ("lift", 1, {s: _pose_path(squeezed[s], lifted[s], self._frames(prog.lift_s / speed)) for s in pm.sides}, closure),
-            ("hold", 1, {s: [lifted[s]] * self._frames(prog.hold_s) for s in pm.sides}, closure),
+        # the moves after the arrival, as (from, to) palm poses per side and their frames
+        above = {s: arrival[s][-1] for s in pm.sides}     # where the arrival ends
+        moves = [
+            ("descend", 0, {s: (above[s], pm.poses[s]) for s in pm.sides}, len(next(iter(descent.values()))), prog.preshape),
+            ("approach", 1, {s: (pm.poses[s], grasps[s]) for s in pm.sides}, self._frames(prog.approach_s / speed), prog.preshape),
+            ("close", 1, {s: (grasps[s], squeezed[s]) for s in pm.sides}, self._frames(prog.close_s / speed), closure),
+            ("settle", 1, {s: (squeezed[s], squeezed[s]) for s in pm.sides}, self._frames(prog.settle_s), closure),
+            ("lift", 1, {s: (squeezed[s], lifted[s]) for s in pm.sides}, self._frames(prog.lift_s / speed), closure),
+            ("hold", 1, {s: (lifted[s], lifted[s]) for s in pm.sides}, self._frames(prog.hold_s), closure),
         ]
+        segments = [("arrive", 0, arrival, None)]
+        q = _servo_path(kinematics, q_start, pm.sides, arrival)[-1]
+        for name, phase, ends, n, hand_goal in moves:
+            if n == 0:
+                continue
+            paths, q = _paced(kinematics, q, ends, n)
+            segments.append((name, phase, paths, hand_goal))
         steps, hands = [], np.array(start_hands, dtype=np.float64).reshape(2, 6)
         current = {s: start_palms[s] for s in d.SIDES}
         for name, phase, paths, hand_goal in segments:
@@ -350,7 +359,7 @@ class Expert:
     def _arm_path(q_start, q_goal, control, bend, arm: slice, n: int) -> np.ndarray:
         """(n', 24) configurations from (excluded) ``q_start`` to ``q_goal`` in min-jerk time,
         straight in joint space or along the quadratic Bezier curve with ``control``, plus the
-        ``bend``; n' >= n frames, more where the arm's joints would pass ARRIVAL_SPEED of their
+        ``bend``; n' >= n frames, more where the arm's joints would pass JOINT_SPEED of their
         velocity limit."""
         def arm_path(u):
             u = u[:, None]
@@ -421,15 +430,45 @@ class Expert:
 def _stretched(q_start: np.ndarray, arm: slice, n: int, arm_path: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
     """(n', 24) configurations: ``q_start`` with the arm along ``arm_path(u)`` (u in (0, 1],
     min-jerk spaced, start excluded), n' >= n frames, more where the arm's joints would pass
-    ARRIVAL_SPEED of their velocity limit."""
+    JOINT_SPEED of their velocity limit."""
     while True:
         path = np.repeat(q_start[None], n, axis=0)
         path[:, arm] = arm_path(_min_jerk(n + 1)[1:])
         speed = np.max(np.abs(np.diff(np.vstack([q_start[None], path])[:, arm], axis=0)), axis=0) * FPS
-        ratio = float(np.max(speed / (ARRIVAL_SPEED * d.VELOCITY_LIMIT[arm])))
+        ratio = float(np.max(speed / (JOINT_SPEED * d.VELOCITY_LIMIT[arm])))
         if ratio <= 1.0:
             return path
         n = int(np.ceil(n * ratio))
+
+
+def _servo_path(kinematics, q_start: np.ndarray, sides, palms: dict[str, list]) -> np.ndarray:
+    """(K, 24) configurations the robot's servo reaches for the palm poses ``palms[side]``:
+    its IK per pose, seeded from the last solution (the closest pose where one is out of reach)."""
+    from services.robot.controller import SERVO_IK
+
+    q, out = np.array(q_start, dtype=np.float64), []
+    for k in range(len(next(iter(palms.values())))):
+        for side in sides:
+            q = kinematics.solve_ik(side, palms[side][k], q, frame=d.palm_frame(side), options=SERVO_IK).q
+        out.append(q)
+    return np.array(out)
+
+
+def _paced(kinematics, q_start: np.ndarray, ends: dict, n: int) -> tuple[dict[str, list], np.ndarray]:
+    """The straight palm moves ``ends[side] = (from, to)`` in n' >= n min-jerk frames, more
+    where the servo would swing an arm joint past JOINT_SPEED of its velocity limit (near the
+    wrist singularity a few centimetres of palm motion turn joints 4 and 6 by a radian: driven
+    faster, the sim's motors lag and the palm leaves its path); and the configuration at the end."""
+    sides = list(ends)
+    arms = np.concatenate([np.arange(24)[d.arm_slice(s)] for s in sides])
+    while True:
+        paths = {s: _pose_path(T_a, T_b, n) for s, (T_a, T_b) in ends.items()}
+        q = _servo_path(kinematics, q_start, sides, paths)
+        speed = np.max(np.abs(np.diff(np.vstack([q_start[None], q])[:, arms], axis=0)), axis=0) * FPS
+        ratio = float(np.max(speed / (JOINT_SPEED * d.VELOCITY_LIMIT[arms])))
+        if ratio <= 1.0 or n >= MAX_PACED_FRAMES:
+            return paths, q[-1]
+        n = min(int(np.ceil(n * ratio)), MAX_PACED_FRAMES)
 
 
 def _servo_follows(kinematics, side: str, q_start: np.ndarray, path: np.ndarray, poses) -> bool:

@@ -239,6 +239,18 @@ def categories() -> list[str]:
     return list(_load())
 
 
+@functools.cache
+def comfortable_margin(category: str, path: Path = OFFSETS_PATH) -> float:
+    """Rad: where the category states one, a candidate whose grasp and lift pass nearer a joint
+    limit or the wrist singularity than this yields to a later one that keeps it (0: the data's
+    order alone decides)."""
+    data = json.loads(path.read_text())
+    margin = float(data["categories"].get(category, {}).get("comfortable_margin", 0.0))
+    if not (math.isfinite(margin) and margin >= 0.0):
+        raise PreManipulationError(f"{path}: the comfortable margin of {category} must be a number >= 0")
+    return margin
+
+
 def candidate_specs(category: str, hands: Iterable[str] | None = None) -> list[CandidateSpec]:
     """The candidates of `category` that move exactly `hands` (default: the category's first
     candidate's hands, i.e. the right hand for single-hand categories, both for the tray)."""

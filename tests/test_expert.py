@@ -8,6 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from ofa.expert import Expert, load_programs
 from ofa.rollout import run_expert_episode
@@ -62,6 +63,49 @@ def test_a_grasp_that_does_not_close_is_reported_as_a_failure(world, planner):
     assert not result["success"] and not result["status"]["lifted"]
 
 
+def test_the_moves_after_the_arrival_keep_every_joint_within_its_speed(world, planner):
+    """Sanitizer seed 20's side grasp lies by the wrist singularity: its 8 cm descent turns
+    joints 4 and 6 by a radian. Streamed at the program's pace the sim's motors lagged and the
+    palm fell onto the bottle; the demonstrator slows such a move until the servo's IK keeps
+    every arm joint within JOINT_SPEED of its velocity limit. Its lift passes through the
+    singularity (no pace helps there), so the planner prefers the shoulder grasp, whose whole
+    demonstration stays within the speed."""
+    from ofa.expert import FPS, JOINT_SPEED, _servo_path
+    from services.planner.core import ObjectGoal
+    from shared.geometry import transform_from_pose
+    from shared.messages import CameraFrame
+    from shared.objects.scenes import make_scene
+
+    world.reset(make_scene("grasp_sanitizer", "in", 20))
+    truth = world.object_poses()["sanitizer"]
+    T_object = transform_from_pose(truth["position"], truth["quaternion_xyzw"])
+    q_start, image = world.joint_state()[0], world.render_camera("left")
+    planner.update_obstacles(CameraFrame("left", 0, world.time, image.rgb, image.depth, image.K,
+                                         image.T_world_camera), q_start)
+    kinematics, arm = RobotKinematics(), d.arm_slice("right")
+
+    def speeds_by_segment(candidate):
+        goal = ObjectGoal(T_object, "bottle", "sanitizer", ("right",), candidate)
+        chosen = planner.rank_candidates(goal, q_start)[0]
+        rng = np.random.default_rng([20, 0xE4])  # as `ofa expert` draws it for seed 20
+        steps, _ = Expert("grasp_sanitizer", rng).plan(T_object, q_start, kinematics, chosen.pose)
+        palms = [make_transform(Rotation.from_quat(s.poses[1, 3:]).as_matrix(), s.poses[1, :3]) for s in steps]
+        q = np.vstack([q_start[None], _servo_path(kinematics, q_start, ["right"], {"right": palms})])
+        speed = np.max(np.abs(np.diff(q[:, arm], axis=0)) * FPS / d.VELOCITY_LIMIT[arm], axis=1)
+        out = {}
+        for k, step in enumerate(steps):
+            out.setdefault(step.segment, []).append(speed[k])
+        return chosen.pose.name, {name: (len(v), max(v)) for name, v in out.items()}
+
+    name, side = speeds_by_segment("side")
+    frames, fastest = side["descend"]
+    assert fastest <= JOINT_SPEED + 1e-3
+    assert frames > 2 * FPS * load_programs()["bottle"].descend_s / 1.2   # slowed down
+    name, preferred = speeds_by_segment(None)
+    assert name == "shoulder"
+    assert all(fastest <= JOINT_SPEED + 1e-3 for _, fastest in preferred.values())
+
+
 def _manipulation_in_object_frame(steps, T_object):
     """The right palm's manipulation-phase positions in the object frame."""
     inverse = np.linalg.inv(T_object)
@@ -93,7 +137,7 @@ def test_a_jittered_grasp_out_of_reach_falls_back_to_the_planned_grasp():
     # Jitter this large puts every drawn grasp metres off: the demonstrator must still start
     # the demonstration the planner vouched for, grasping exactly where it planned.
     programs = load_programs()
-    programs["cylinder"] = dataclasses.replace(programs["cylinder"], jitter_position=0.5)
+    programs["cylinder"] = dataclasses.replace(programs["cylinder"], jitter_position=5.0)
     kinematics = RobotKinematics()
     T_object = make_transform(np.eye(3), [0.50, -0.20, TABLE.top_z])
     expert = Expert("grasp_cup", np.random.default_rng(0), programs)

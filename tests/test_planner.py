@@ -22,6 +22,7 @@ from services.sim.world import SimWorld
 from shared.geometry import invert_transform, make_transform, rotation_angle, rpy_to_matrix, transform_from_pose
 from shared.objects.catalog import load_catalog
 from shared.objects.scenes import make_scene, task_spec
+import shared.pre_manipulation as pm_data
 from shared.robot import description as d
 
 
@@ -367,3 +368,18 @@ def test_candidates_out_of_reach_are_reported_with_the_reason(planner, world):
     with pytest.raises(PlanningError) as error:
         planner.plan(far, q)
     assert error.value.code == "unreachable" and error.value.details["reason"] == "out_of_reach"
+
+
+def test_a_candidate_by_the_wrist_singularity_yields_to_a_comfortable_one(planner, world):
+    """Sanitizer seed 8: the side grasp is reachable only through the wrist singularity (its
+    lift swings joints 4 and 6, the arm lags and the palm leaves its path); the shoulder grasp
+    after it in the data's order has room, and is preferred."""
+    scene = make_scene("grasp_sanitizer", "in", 8)
+    q = observe(planner, world, scene)
+    ranked = planner.rank_candidates(object_goal(scene), q)
+    by_name, comfortable = {c.pose.name: c for c in ranked}, pm_data.comfortable_margin("bottle")
+    assert comfortable > 0.0 and pm_data.comfortable_margin("mug") == 0.0   # a category's choice
+    assert by_name["side"].reachable and by_name["side"].margin < comfortable
+    assert ranked[0].pose.name == "shoulder" and ranked[0].margin >= comfortable
+    first = planner.rank_candidates(object_goal(scene), q, first_only=True)
+    assert first[0].pose.name == "shoulder"

@@ -306,8 +306,12 @@ class Planner:
     def rank_candidates(self, goal: ObjectGoal, q_start, env: Environment | None = None,
                         first_only: bool = False) -> list[RankedCandidate]:
         """Every candidate of the object's category for its hands, judged by collision-free IK:
-        reachable ones first, in the data's order of preference (first_only: stop at the
-        first reachable one)."""
+        reachable ones first, in the data's order of preference, except that in a category
+        with a comfortable margin (`shared.pre_manipulation.comfortable_margin`) one whose grasp
+        and lift pass nearer a joint limit or the wrist singularity comes after those that do
+        not (there the arm lags its targets and the palm leaves its path: the sanitizer's side
+        grasp at margins 0.0 and 0.015 knocked the bottle over). first_only: stop at the first
+        comfortable reachable one."""
         with self._lock:
             return self._rank_candidates(goal, q_start, env, first_only)
 
@@ -322,12 +326,13 @@ class Planner:
             if not specs:
                 raise PlanningError(f"category {goal.category!r} has no candidate {goal.candidate!r} for "
                                     f"{'+'.join(hands)}", code="bad_request")
+        comfortable = pm.comfortable_margin(goal.category)
         ranked = []
         for spec in specs:
             ranked.append(self._judge(spec, goal.T_object, symmetry, q_start, env, keep))
-            if first_only and ranked[-1].reachable:
+            if first_only and ranked[-1].reachable and ranked[-1].margin >= comfortable:
                 break
-        return sorted(ranked, key=lambda c: not c.reachable)
+        return sorted(ranked, key=lambda c: (not c.reachable, not c.margin >= comfortable))
 
     def _judge(self, spec: pm.CandidateSpec, T_object, symmetry, q_start, env, keep: int = 1) -> RankedCandidate:
         """The candidate's best variants by reach score through collision-free IK at T_m and IK
