@@ -14,7 +14,10 @@ and the object somewhere in the task's collection rectangle. The expert
    lifts (by its category's ``shared.pre_manipulation.manipulation_lift``, which the planner
    guarantees is reachable from T_m) and holds (phase 1). This end trajectory is the same
    program in T_m's frame in every episode, up to small human-like variation — the consistency
-   OFA exploits.
+   OFA exploits. Each move is slowed where the servo's IK, following it pose by pose, would
+   swing an arm joint past JOINT_SPEED of its velocity limit (by the wrist singularity a few
+   centimetres of palm motion turn joints 4 and 6 by a radian), as a person slows down in an
+   awkward pose.
 
 The per-category programs (finger closure, lift, timings, variation) are data:
 ``ofa/data/expert.json``. The output is a list of :class:`ExpertStep` at the data rate; the
