@@ -200,7 +200,7 @@ class Expert:
             squeezed = {s: _translate(grasps[s], grasps[s][:3, 2] * prog.squeeze) for s in pm.sides}
             lifted = {s: _translate(squeezed[s], self.lift) for s in pm.sides}
             try:
-                arrival, descent = self._arrival(kinematics, q_start, pm, n_arrive, speed,
+                arrival, above, descent_frames = self._arrival(kinematics, q_start, pm, n_arrive, speed,
                                                  {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides},
                                                  object_tree, collision_free)
                 break
@@ -210,9 +210,8 @@ class Expert:
                 planned = attempt == GRASP_ATTEMPTS - 1
                 grasps = {s: pm.grasps[s] if planned else self._jittered_grasp(pm.grasps[s]) for s in pm.sides}
         # the moves after the arrival, as (from, to) palm poses per side and their frames
-        above = {s: arrival[s][-1] for s in pm.sides}     # where the arrival ends
         moves = [
-            ("descend", 0, {s: (above[s], pm.poses[s]) for s in pm.sides}, len(next(iter(descent.values()))), prog.preshape),
+            ("descend", 0, {s: (above[s], pm.poses[s]) for s in pm.sides}, descent_frames, prog.preshape),
             ("approach", 1, {s: (pm.poses[s], grasps[s]) for s in pm.sides}, self._frames(prog.approach_s / speed), prog.preshape),
             ("close", 1, {s: (grasps[s], squeezed[s]) for s in pm.sides}, self._frames(prog.close_s / speed), closure),
             ("settle", 1, {s: (squeezed[s], squeezed[s]) for s in pm.sides}, self._frames(prog.settle_s), closure),
@@ -254,7 +253,8 @@ class Expert:
         via point (the shoulder and elbow swing a little differently each time), then straight
         down onto T_m. Lower starts of the descent are tried when the higher ones are out of
         reach or bring the palm too near the table on the way; with ``collision_free``, the
-        planner's path to the highest start is the last resort."""
+        planner's path to the highest start is the last resort. Returns the palm poses of the
+        way, where the descent starts, and the descent's frames at the program's pace."""
         prog = self.program
         problems = []
         tries = [(h, None) for h in (prog.descend, prog.descend / 2, 0.0)]
@@ -270,8 +270,7 @@ class Expert:
                 problems.append(f"{height * 100:.0f} cm above T_m{' (planned)' if planned else ''}: {exc}")
                 continue
             frames = self._frames(prog.descend_s / speed) if height > 0 else 0
-            descent = {s: _pose_path(above[s], pm.poses[s], frames) if frames else [] for s in pm.sides}
-            return path, descent
+            return path, above, frames
         raise ValueError("the demonstrator cannot reach T_m: " + "; ".join(problems))
 
     def _joint_path(self, kinematics, q_start: np.ndarray, sides, goals: dict, n: int,
