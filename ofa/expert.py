@@ -219,7 +219,7 @@ class Expert:
             ("hold", 1, {s: (lifted[s], lifted[s]) for s in pm.sides}, self._frames(prog.hold_s), closure),
         ]
         segments = [("arrive", 0, arrival, None)]
-        q = _servo_path(kinematics, q_start, pm.sides, arrival)[-1]
+        q = _servo_path(kinematics, q_start, pm.sides, arrival)[0][-1]
         for name, phase, ends, n, hand_goal in moves:
             if n == 0:
                 continue
@@ -443,17 +443,19 @@ def _stretched(q_start: np.ndarray, arm: slice, n: int, arm_path: Callable[[np.n
         n = int(np.ceil(n * ratio))
 
 
-def _servo_path(kinematics, q_start: np.ndarray, sides, palms: dict[str, list]) -> np.ndarray:
+def _servo_path(kinematics, q_start: np.ndarray, sides, palms: dict[str, list]) -> tuple[np.ndarray, bool]:
     """(K, 24) configurations the robot's servo reaches for the palm poses ``palms[side]``:
-    its IK per pose, seeded from the last solution (the closest pose where one is out of reach)."""
+    its IK per pose, seeded from the last solution (the closest pose where one is out of
+    reach); and whether every pose was reached."""
     from services.robot.controller import SERVO_IK
 
-    q, out = np.array(q_start, dtype=np.float64), []
+    q, out, reached = np.array(q_start, dtype=np.float64), [], True
     for k in range(len(next(iter(palms.values())))):
         for side in sides:
-            q = kinematics.solve_ik(side, palms[side][k], q, frame=d.palm_frame(side), options=SERVO_IK).q
+            result = kinematics.solve_ik(side, palms[side][k], q, frame=d.palm_frame(side), options=SERVO_IK)
+            q, reached = result.q, reached and result.success
         out.append(q)
-    return np.array(out)
+    return np.array(out), reached
 
 
 def _paced(kinematics, q_start: np.ndarray, ends: dict, n: int) -> tuple[dict[str, list], np.ndarray]:
@@ -465,7 +467,7 @@ def _paced(kinematics, q_start: np.ndarray, ends: dict, n: int) -> tuple[dict[st
     arms = np.concatenate([np.arange(24)[d.arm_slice(s)] for s in sides])
     while True:
         paths = {s: _pose_path(T_a, T_b, n) for s, (T_a, T_b) in ends.items()}
-        q = _servo_path(kinematics, q_start, sides, paths)
+        q, _ = _servo_path(kinematics, q_start, sides, paths)
         speed = np.max(np.abs(np.diff(np.vstack([q_start[None], q])[:, arms], axis=0)), axis=0) * FPS
         ratio = float(np.max(speed / (JOINT_SPEED * d.VELOCITY_LIMIT[arms])))
         if ratio <= 1.0 or n >= MAX_PACED_FRAMES:
@@ -477,15 +479,9 @@ def _servo_follows(kinematics, side: str, q_start: np.ndarray, path: np.ndarray,
     """Whether the robot's servo, solving IK for each palm pose seeded from the last solution,
     stays on the joint ``path``. A planned path may linger by the wrist singularity, where the
     servo's IK drifts to another split of joints 4 and 6 and on to a joint limit."""
-    from services.robot.controller import SERVO_IK
-
-    arm, q = d.arm_slice(side), np.array(q_start, dtype=np.float64)
-    for q_path, T in zip(path, poses):
-        result = kinematics.solve_ik(side, T, q, frame=d.palm_frame(side), options=SERVO_IK)
-        if not result.success or np.max(np.abs(result.q[arm] - q_path[arm])) > SERVO_TRACKING_TOLERANCE:
-            return False
-        q = result.q
-    return True
+    q, reached = _servo_path(kinematics, q_start, [side], {side: list(poses)})
+    arm = d.arm_slice(side)
+    return reached and float(np.max(np.abs(q[:, arm] - np.asarray(path)[:, arm]))) <= SERVO_TRACKING_TOLERANCE
 
 
 @cache

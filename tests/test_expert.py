@@ -90,7 +90,7 @@ def test_the_moves_after_the_arrival_keep_every_joint_within_its_speed(world, pl
         rng = np.random.default_rng([20, 0xE4])  # as `ofa expert` draws it for seed 20
         steps, _ = Expert("grasp_sanitizer", rng).plan(T_object, q_start, kinematics, chosen.pose)
         palms = [make_transform(Rotation.from_quat(s.poses[1, 3:]).as_matrix(), s.poses[1, :3]) for s in steps]
-        q = np.vstack([q_start[None], _servo_path(kinematics, q_start, ["right"], {"right": palms})])
+        q = np.vstack([q_start[None], _servo_path(kinematics, q_start, ["right"], {"right": palms})[0]])
         speed = np.max(np.abs(np.diff(q[:, arm], axis=0)) * FPS / d.VELOCITY_LIMIT[arm], axis=1)
         out = {}
         for k, step in enumerate(steps):
