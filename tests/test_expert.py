@@ -8,7 +8,6 @@ import dataclasses
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from ofa.expert import Expert, load_programs
 from ofa.rollout import run_expert_episode
@@ -89,7 +88,8 @@ def test_the_moves_after_the_arrival_keep_every_joint_within_its_speed(world, pl
         chosen = planner.rank_candidates(goal, q_start)[0]
         rng = np.random.default_rng([20, 0xE4])  # as `ofa expert` draws it for seed 20
         steps, _ = Expert("grasp_sanitizer", rng).plan(T_object, q_start, kinematics, chosen.pose)
-        palms = [make_transform(Rotation.from_quat(s.poses[1, 3:]).as_matrix(), s.poses[1, :3]) for s in steps]
+        right = d.SIDES.index("right")
+        palms = [transform_from_pose(s.poses[right, :3], s.poses[right, 3:]) for s in steps]
         q = np.vstack([q_start[None], _servo_path(kinematics, q_start, ["right"], {"right": palms})[0]])
         speed = np.max(np.abs(np.diff(q[:, arm], axis=0)) * FPS / d.VELOCITY_LIMIT[arm], axis=1)
         out = {}
