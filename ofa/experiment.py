@@ -23,6 +23,10 @@ goes on from there. A cell that fails is reported and the others still run.
 
 After a run, and with ``--results-only``, ``docs/results/<experiment>.md`` and ``.png`` set our
 success rates beside the paper's (``ofa/data/paper_results.json``, the one copy of them).
+The artifacts are too big to commit, so every measured cell and its checkpoint's provenance is
+also kept in ``docs/results/cells.json`` (the ledger, committed): a later run on another
+machine or a fresh checkout adds its cells to the ones measured before instead of dropping them,
+and a cell measured again replaces its old entry.
 
 The runner takes its three stage functions as parameters (:class:`Stages`), so tests drive it
 with cheap stand-ins; :func:`runtime_stages` are the real ones (``ofa.collect``, the trainer,
@@ -45,6 +49,7 @@ from typing import Callable
 PAPER_RESULTS_PATH = Path(__file__).parent / "data" / "paper_results.json"
 DEFAULT_ROOT = Path("experiments")
 DEFAULT_RESULTS_DIR = Path("docs/results")
+LEDGER_NAME = "cells.json"      # in the results folder: every cell measured so far, all experiments
 DEFAULT_EPISODES = 20           # evaluation episodes per cell (the paper ran 10)
 COLLECT_SPLIT = "in"            # demonstrations come from the collection area, as in the paper
 COLLECT_SEED = 0                # scene seeds 0… for demonstrations …
@@ -442,15 +447,43 @@ class CellResult:
         return f"{self.percent:.0f} % [{100 * low:.0f}–{100 * high:.0f}] n={self.episodes}"
 
 
-def read_results(exp: Experiment, root: Path = DEFAULT_ROOT) -> dict[Cell, CellResult]:
-    """Every cell of the experiment that has an evaluation report, whatever its episode count."""
-    artifacts, results = Artifacts(Path(root)), {}
+def read_results(exp: Experiment, root: Path = DEFAULT_ROOT, ledger: dict | None = None) -> dict[Cell, CellResult]:
+    """Every cell of the experiment that has an evaluation report under ``root``, whatever its
+    episode count, or else an entry in the ledger (a measurement of an earlier run)."""
+    return ledger_results(exp, record_measurements(exp, root, ledger or read_ledger(None)))
+
+
+def ledger_results(exp: Experiment, ledger: dict) -> dict[Cell, CellResult]:
+    results = {}
+    for cell in exp.cells:
+        entry = ledger["cells"].get(cell.name)
+        if entry and entry.get("episodes"):
+            results[cell] = CellResult(entry["successes"], entry["episodes"], tuple(entry["ci95"]),
+                                       entry.get("seed"), entry.get("failures_by_stage") or {})
+    return results
+
+
+def read_ledger(path: Path | None) -> dict:
+    """The committed record of measured cells and checkpoints ({"cells": {}, "checkpoints": {}});
+    empty when there is none yet."""
+    ledger = (read_json(path) if path else None) or {}
+    return {"cells": dict(ledger.get("cells", {})), "checkpoints": dict(ledger.get("checkpoints", {}))}
+
+
+def record_measurements(exp: Experiment, root: Path, ledger: dict) -> dict:
+    """The ledger with this root's evaluation reports and checkpoint provenance of ``exp`` put in
+    (they replace older entries of the same cell; entries this root lacks stay)."""
+    artifacts = Artifacts(Path(root))
+    cells, checkpoints = dict(ledger["cells"]), dict(ledger["checkpoints"])
     for cell in exp.cells:
         report = read_json(artifacts.report_json(cell))
         if report and report.get("episodes"):
-            results[cell] = CellResult(report["successes"], report["episodes"], tuple(report["ci95"]),
-                                       report.get("seed"), report.get("failures_by_stage", {}))
-    return results
+            cells[cell.name] = {key: report.get(key) for key in
+                                ("successes", "episodes", "ci95", "seed", "failures_by_stage")}
+        config = read_json(artifacts.checkpoint(cell) / "config.json")
+        if config is not None:    # trained here (the root's artifacts do not travel between machines)
+            checkpoints[cell.checkpoint_name] = {"machine": cpu_name(), **config.get("provenance", {})}
+    return {"cells": dict(sorted(cells.items())), "checkpoints": dict(sorted(checkpoints.items()))}
 
 
 def column_label(paper: dict, column: Column, with_demos: bool) -> str:
@@ -499,8 +532,8 @@ def stage_commands(exp: Experiment, options: RunOptions) -> list[str]:
             f"--seed {EVAL_SEED} --out {root / 'evals' / f'TASK-METHOD-DEMOS-{exp.split}'}"]
 
 
-def machine() -> str:
-    """CPU model and cores of the machine writing the results."""
+def cpu_name() -> str:
+    """CPU model and cores of this machine."""
     model = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -509,22 +542,26 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{model}, {os.cpu_count()} cores, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+    return f"{model}, {os.cpu_count()} cores"
 
 
-def checkpoint_rows(exp: Experiment, root: Path) -> list[list[str]]:
+def machine() -> str:
+    """The machine writing the results."""
+    return f"{cpu_name()}, {platform.system()} {platform.release()}, Python {platform.python_version()}"
+
+
+def checkpoint_rows(exp: Experiment, ledger: dict) -> list[list[str]]:
     """Per built checkpoint: what trained it and how long (from its recorded provenance)."""
-    artifacts, rows = Artifacts(Path(root)), []
+    rows = []
     for cell in {c.checkpoint_name: c for c in exp.cells}.values():
-        path = artifacts.checkpoint(cell)
-        config = read_json(path / "config.json")
-        if config is None:
+        p = ledger["checkpoints"].get(cell.checkpoint_name)
+        if p is None:
             continue
-        p = config.get("provenance", {})
         seconds = p.get("train_seconds")
         rows.append([cell.checkpoint_name, str(p.get("demos", cell.demos)), str(p.get("steps", "?")),
                      "yes" if p.get("complete", True) else "no (partial)", _training_device(p),
-                     str(p.get("threads", "?")), f"{seconds / 60:.1f} min" if seconds is not None else "?"])
+                     str(p.get("threads", "?")), f"{seconds / 60:.1f} min" if seconds is not None else "?",
+                     p.get("machine", "?")])
     return rows
 
 
@@ -541,8 +578,10 @@ def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
     return lines + ["| " + " | ".join(row) + " |" for row in rows]
 
 
-def results_markdown(exp: Experiment, root: Path, paper: dict, options: RunOptions, plot_name: str) -> str:
-    results = read_results(exp, root)
+def results_markdown(exp: Experiment, ledger: dict, paper: dict, options: RunOptions, plot_name: str) -> str:
+    """The results page of ``exp`` from the ledger (:func:`record_measurements` has put the run's
+    own measurements in it)."""
+    results = ledger_results(exp, ledger)
     table = paper["experiments"][exp.name]
     header = ["task"] + [f"{column_label(paper, c, exp.varies_demos)} {who}"
                          for c in exp.columns for who in ("ours", "paper")]
@@ -565,14 +604,14 @@ def results_markdown(exp: Experiment, root: Path, paper: dict, options: RunOptio
               f"- Episode counts: {dataset_size()} demonstrations per task collected (training takes the first "
               f"DEMOS, the next ones are its validation episodes); evaluation episodes per cell: "
               f"{', '.join(map(str, eval_ns)) or MISSING} (the paper: {paper['trials_per_cell']}).",
-              f"- Machine (the one writing this file; each checkpoint's training device is below): {machine()}.",
+              f"- Machine (the one writing this file; each checkpoint's training machine and device is below): {machine()}.",
               f"- Written: {time.strftime('%Y-%m-%d %H:%M %Z')}.", "",
               "## Checkpoints", ""]
-    built, needed = checkpoint_rows(exp, root), len({c.checkpoint_name for c in exp.cells})
+    built, needed = checkpoint_rows(exp, ledger), len({c.checkpoint_name for c in exp.cells})
     lines += [f"{len(built)} of {needed} checkpoints built.", ""]
     if built:
         lines += _markdown_table(["checkpoint", "demos", "steps", "complete", "trained on", "threads",
-                                  "training time"], built)
+                                  "training time", "machine"], built)
     lines += ["", "## Failures by stage", ""]
     failures = [[cell.name, f"{r.successes}/{r.episodes}",
                  ", ".join(f"{s}: {k}" for s, k in sorted(r.failures_by_stage.items())) or "none"]
@@ -627,14 +666,18 @@ def plot_results(exp: Experiment, results: dict[Cell, CellResult], paper: dict, 
 
 def write_results(exp: Experiment, root: Path = DEFAULT_ROOT, out_dir: Path = DEFAULT_RESULTS_DIR,
                   options: RunOptions | None = None, paper: dict | None = None) -> tuple[Path, Path]:
-    """docs/results/<experiment>.md and .png from whatever evaluation reports exist. ``exp`` is the
-    whole experiment (not a --tasks/--methods subset), so earlier runs' cells stay in it."""
+    """docs/results/<experiment>.md and .png from the root's evaluation reports and the ledger's
+    earlier ones, and the ledger brought up to date. ``exp`` is the whole experiment (not a
+    --tasks/--methods subset), so earlier runs' cells stay in it."""
     paper = paper or load_paper_results()
     options = options or RunOptions(root=Path(root))
     out_dir = Path(out_dir)
-    md, png = out_dir / f"{exp.name}.md", out_dir / f"{exp.name}.png"
-    plot_results(exp, read_results(exp, root), paper, png)
-    md.write_text(results_markdown(exp, root, paper, options, png.name))
+    md, png, ledger_path = out_dir / f"{exp.name}.md", out_dir / f"{exp.name}.png", out_dir / LEDGER_NAME
+    ledger = record_measurements(exp, root, read_ledger(ledger_path))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    plot_results(exp, ledger_results(exp, ledger), paper, png)
+    md.write_text(results_markdown(exp, ledger, paper, options, png.name))
+    ledger_path.write_text(json.dumps(ledger, indent=1) + "\n")
     return md, png
 
 

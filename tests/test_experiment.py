@@ -263,6 +263,31 @@ def test_results_markdown_and_plot_are_written(tmp_path):
     assert "demos.png" in text and "Table 2" in text
 
 
+def test_cells_measured_on_another_machine_stay_in_the_results_and_a_new_measurement_replaces_its_own(tmp_path):
+    """The artifacts do not travel (experiments/ is not committed); the ledger does. A run in a
+    fresh checkout adds its cells to the earlier ones instead of writing a table of its own."""
+    table1, out = ex.experiment("table1"), tmp_path / "docs" / "results"
+    earlier, fresh = tmp_path / "machine-a", tmp_path / "machine-b"
+    fake = StandIns(successes=3)
+    ex.run_experiment(ex.select(table1, ["grasp_cup", "take_mug"], ["ofa"]), fake.stages(), earlier,
+                      episodes=4, progress=quiet())
+    ex.write_results(table1, earlier, out)
+
+    write_fake_report(ex.Artifacts(fresh).report(ex.Cell("take_mug", "ofa", 30, "in")), 1, 4)
+    write_fake_report(ex.Artifacts(fresh).report(ex.Cell("lift_tray", "act", 30, "in")), 2, 4)
+    md, _ = ex.write_results(table1, fresh, out)
+
+    rows = {row.split(" | ")[0]: row.split(" | ") for row in md.read_text().splitlines() if row.startswith("| ")}
+    assert rows["| Grasp Cup"][9] == "75 % [30–95] n=4"          # machine a's, kept
+    assert rows["| Take Mug"][9] == "25 % [5–70] n=4"             # measured again on b: b's
+    assert rows["| Lift Tray"][1] == "50 % [15–85] n=4"           # b's new cell
+    assert "3 of 35 cells measured" in md.read_text()
+    assert "| grasp_cup-ofa-30 | 30 |" in md.read_text()         # a's checkpoint provenance, kept
+    ledger = ex.read_ledger(out / ex.LEDGER_NAME)
+    assert ledger["cells"]["take_mug-ofa-30-in"]["successes"] == 1
+    assert set(ledger["checkpoints"]) == {"grasp_cup-ofa-30", "take_mug-ofa-30"}
+
+
 def test_cli_dry_run_and_bad_names(tmp_path, capsys):
     from ofa.cli import main
 
