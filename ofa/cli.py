@@ -464,6 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results-dir", default="docs/results", help="where <experiment>.md and .png go")
     p.add_argument("--dry-run", action="store_true", help="print the plan and what is cached; run nothing")
     p.add_argument("--results-only", action="store_true", help="only rewrite the results from existing reports")
+    p.add_argument("--remeasure", action="store_true",
+                   help="build and evaluate cells the results ledger (docs/results/cells.json) already holds")
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("demo", help="the main job: bring the runtime up, run the demo, shut down (make demo)")

@@ -2,7 +2,7 @@
 
     ofa experiment table1|position|background|demos [--tasks T ...] [--methods M ...]
                    [--episodes 20] [--train-steps S] [--threads N] [--root experiments]
-                   [--dry-run] [--results-only]
+                   [--dry-run] [--results-only] [--remeasure]
 
 An experiment is a grid of cells (task, method, demonstrations, split): the grid of the paper's
 Table 1, Fig. 4a, Fig. 4b or Table 2 (``EXPERIMENTS``). A cell needs three artifacts, each built
@@ -26,7 +26,8 @@ success rates beside the paper's (``ofa/data/paper_results.json``, the one copy 
 The artifacts are too big to commit, so every measured cell and its checkpoint's provenance is
 also kept in ``docs/results/cells.json`` (the ledger, committed): a later run on another
 machine or a fresh checkout adds its cells to the ones measured before instead of dropping them,
-and a cell measured again replaces its old entry.
+and does not build again a cell the ledger holds at its episode count (``--remeasure`` does);
+a cell measured again replaces its old entry.
 
 The runner takes its three stage functions as parameters (:class:`Stages`), so tests drive it
 with cheap stand-ins; :func:`runtime_stages` are the real ones (``ofa.collect``, the trainer,
@@ -312,20 +313,31 @@ def _clock(seconds: float) -> str:
 class RunSummary:
     evaluated: list[Cell] = field(default_factory=list)     # this run or cached
     failed: dict[str, str] = field(default_factory=dict)    # cell name -> why
+    recorded: list[Cell] = field(default_factory=list)      # measured by an earlier run (the ledger)
 
 
 def run_experiment(exp: Experiment, stages: Stages, root: Path = DEFAULT_ROOT, episodes: int = DEFAULT_EPISODES,
-                   progress: Progress | None = None) -> RunSummary:
-    """Build every cell's dataset, checkpoint and evaluation, skipping finished ones. A cell that
-    fails is recorded and the others go on (the cells needing a failed dataset are skipped);
-    KeyboardInterrupt stops the run."""
+                   progress: Progress | None = None, ledger: dict | None = None) -> RunSummary:
+    """Build every cell's dataset, checkpoint and evaluation, skipping finished ones. A cell the
+    ``ledger`` holds at this episode count was measured by an earlier run (on another machine
+    perhaps, whose artifacts are gone) and is not built again. A cell that fails is recorded and
+    the others go on (the cells needing a failed dataset are skipped); KeyboardInterrupt stops
+    the run."""
     if episodes < 1:
         raise ExperimentError("--episodes must be at least 1")
     progress = progress or Progress()
     artifacts, summary = Artifacts(Path(root)), RunSummary()
     broken: dict[Path, str] = {}    # artifacts that failed in this run: not retried for each cell
     progress.line(f"experiment {exp.name}: {len(exp.cells)} cells, {episodes} evaluation episodes each, root {root}")
+    recorded = (ledger or {}).get("cells", {})
     for cell in exp.cells:
+        earlier = recorded.get(cell.name)
+        if (earlier and earlier.get("episodes") == episodes
+                and report_status(artifacts.report_json(cell), episodes)[0] != "cached"):
+            progress.line(f"eval {cell.name}: measured earlier ({earlier['successes']}/{episodes}, in the "
+                          f"results ledger; --remeasure builds it again)")
+            summary.recorded.append(cell)
+            continue
         try:
             data = _ensure_dataset(cell.task, stages, artifacts, broken, progress)
             checkpoint = _ensure_checkpoint(cell, data, stages, artifacts, broken, progress)
@@ -334,7 +346,8 @@ def run_experiment(exp: Experiment, stages: Stages, root: Path = DEFAULT_ROOT, e
         except Exception as exc:    # noqa: BLE001 — one cell's failure must not end a day-long run
             summary.failed[cell.name] = str(exc) or type(exc).__name__
             progress.line(f"cell {cell.name}: FAILED: {summary.failed[cell.name]}")
-    progress.line(f"experiment {exp.name}: {len(summary.evaluated)} cells evaluated, {len(summary.failed)} failed")
+    progress.line(f"experiment {exp.name}: {len(summary.evaluated)} cells evaluated, {len(summary.recorded)} "
+                  f"measured earlier, {len(summary.failed)} failed")
     return summary
 
 
@@ -395,12 +408,18 @@ def _ensure_report(cell: Cell, checkpoint: Path, episodes: int, stages: Stages, 
 
 
 def plan(exp: Experiment, root: Path = DEFAULT_ROOT, episodes: int = DEFAULT_EPISODES,
-         dataset_episodes: Callable[[Path], int] = successful_episodes) -> list[str]:
+         dataset_episodes: Callable[[Path], int] = successful_episodes, ledger: dict | None = None) -> list[str]:
     """What a run would do, cell by cell, without doing any of it (``--dry-run``)."""
     artifacts, wanted = Artifacts(Path(root)), dataset_size()
+    recorded = (ledger or {}).get("cells", {})
     lines = [f"experiment {exp.name}: {exp.title}; {len(exp.cells)} cells, {episodes} evaluation episodes each, "
              f"root {root}"]
     for cell in exp.cells:
+        earlier = recorded.get(cell.name)
+        if (earlier and earlier.get("episodes") == episodes
+                and report_status(artifacts.report_json(cell), episodes)[0] != "cached"):
+            lines.append(f"  {cell.name:<40} measured earlier ({earlier['successes']}/{episodes}, results ledger)")
+            continue
         have = dataset_episodes(artifacts.dataset(cell.task))
         data = "cached" if have >= wanted else f"collect ({have}/{wanted} episodes saved)"
         ckpt, ckpt_detail = checkpoint_status(artifacts.checkpoint(cell))
@@ -693,14 +712,15 @@ def main(args) -> int:
         print(f"ofa experiment: {exc}", file=sys.stderr, flush=True)
         return EXIT_USAGE
     root, options = Path(args.root), RunOptions(args.episodes, args.train_steps, args.threads, Path(args.root))
+    ledger = None if args.remeasure else read_ledger(Path(args.results_dir) / LEDGER_NAME)
     if args.dry_run:
-        print("\n".join(plan(chosen, root, args.episodes)))
+        print("\n".join(plan(chosen, root, args.episodes, ledger=ledger)))
         return EXIT_OK
     code = EXIT_OK
     if not args.results_only:
         stages = runtime_stages(root / "runs", args.train_steps, args.threads)
         try:
-            summary = run_experiment(chosen, stages, root, args.episodes)
+            summary = run_experiment(chosen, stages, root, args.episodes, ledger=ledger)
             code = EXIT_FAILED if summary.failed else EXIT_OK
         except ExperimentError as exc:
             print(f"ofa experiment: {exc}", file=sys.stderr, flush=True)

@@ -288,6 +288,25 @@ def test_cells_measured_on_another_machine_stay_in_the_results_and_a_new_measure
     assert set(ledger["checkpoints"]) == {"grasp_cup-ofa-30", "take_mug-ofa-30"}
 
 
+def test_a_cell_the_ledger_holds_is_not_built_again_unless_remeasured(tmp_path):
+    cells = ex.select(ex.experiment("table1"), ["grasp_cup"], ["act", "ofa"])
+    ledger = {"cells": {"grasp_cup-ofa-30-in": {"successes": 17, "episodes": 20, "ci95": [0.64, 0.95],
+                                               "seed": 1000, "failures_by_stage": {"VERIFY": 3}}},
+              "checkpoints": {}}
+    fake, lines = StandIns(), []
+    summary = ex.run_experiment(cells, fake.stages(), tmp_path, episodes=20, progress=recording(lines), ledger=ledger)
+    assert summary.recorded == [ex.Cell("grasp_cup", "ofa", 30, "in")]
+    assert fake.calls == {"collect": 1, "train": 1, "evaluate": 1}              # act only
+    assert any("grasp_cup-ofa-30-in: measured earlier (17/20" in line for line in lines)
+    assert "measured earlier" in ex.plan(cells, tmp_path, 20, fake.dataset_episodes, ledger)[2]
+    # another episode count is another measurement; no ledger (--remeasure) builds everything
+    ex.run_experiment(cells, fake.stages(), tmp_path, episodes=5, progress=quiet(), ledger=ledger)
+    assert fake.calls["train"] == 2 and fake.calls["evaluate"] == 3
+    fake.calls.clear()
+    assert ex.run_experiment(cells, fake.stages(), tmp_path, episodes=20, progress=quiet()).recorded == []
+    assert fake.calls == {"evaluate": 2}      # both checkpoints are cached; their reports hold 5 episodes
+
+
 def test_cli_dry_run_and_bad_names(tmp_path, capsys):
     from ofa.cli import main
 
