@@ -329,11 +329,9 @@ def run_experiment(exp: Experiment, stages: Stages, root: Path = DEFAULT_ROOT, e
     artifacts, summary = Artifacts(Path(root)), RunSummary()
     broken: dict[Path, str] = {}    # artifacts that failed in this run: not retried for each cell
     progress.line(f"experiment {exp.name}: {len(exp.cells)} cells, {episodes} evaluation episodes each, root {root}")
-    recorded = (ledger or {}).get("cells", {})
     for cell in exp.cells:
-        earlier = recorded.get(cell.name)
-        if (earlier and earlier.get("episodes") == episodes
-                and report_status(artifacts.report_json(cell), episodes)[0] != "cached"):
+        earlier = measured_earlier(cell, artifacts, episodes, ledger)
+        if earlier:
             progress.line(f"eval {cell.name}: measured earlier ({earlier['successes']}/{episodes}, in the "
                           f"results ledger; --remeasure builds it again)")
             summary.recorded.append(cell)
@@ -349,6 +347,15 @@ def run_experiment(exp: Experiment, stages: Stages, root: Path = DEFAULT_ROOT, e
     progress.line(f"experiment {exp.name}: {len(summary.evaluated)} cells evaluated, {len(summary.recorded)} "
                   f"measured earlier, {len(summary.failed)} failed")
     return summary
+
+
+def measured_earlier(cell: Cell, artifacts: Artifacts, episodes: int, ledger: dict | None) -> dict | None:
+    """The ledger's entry of a cell measured at this episode count by an earlier run, where this
+    root has no report of its own (a report here is the newer measurement)."""
+    entry = (ledger or {}).get("cells", {}).get(cell.name)
+    if not entry or entry.get("episodes") != episodes:
+        return None
+    return None if report_status(artifacts.report_json(cell), episodes)[0] == "cached" else entry
 
 
 def _built_once(path: Path, broken: dict[Path, str]) -> None:
@@ -411,13 +418,11 @@ def plan(exp: Experiment, root: Path = DEFAULT_ROOT, episodes: int = DEFAULT_EPI
          dataset_episodes: Callable[[Path], int] = successful_episodes, ledger: dict | None = None) -> list[str]:
     """What a run would do, cell by cell, without doing any of it (``--dry-run``)."""
     artifacts, wanted = Artifacts(Path(root)), dataset_size()
-    recorded = (ledger or {}).get("cells", {})
     lines = [f"experiment {exp.name}: {exp.title}; {len(exp.cells)} cells, {episodes} evaluation episodes each, "
              f"root {root}"]
     for cell in exp.cells:
-        earlier = recorded.get(cell.name)
-        if (earlier and earlier.get("episodes") == episodes
-                and report_status(artifacts.report_json(cell), episodes)[0] != "cached"):
+        earlier = measured_earlier(cell, artifacts, episodes, ledger)
+        if earlier:
             lines.append(f"  {cell.name:<40} measured earlier ({earlier['successes']}/{episodes}, results ledger)")
             continue
         have = dataset_episodes(artifacts.dataset(cell.task))
