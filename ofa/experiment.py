@@ -51,6 +51,8 @@ PAPER_RESULTS_PATH = Path(__file__).parent / "data" / "paper_results.json"
 DEFAULT_ROOT = Path("experiments")
 DEFAULT_RESULTS_DIR = Path("docs/results")
 LEDGER_NAME = "cells.json"      # in the results folder: every cell measured so far, all experiments
+LEDGER_PROVENANCE = ("demos", "steps", "complete", "seed", "device", "torch", "threads", "train_seconds",
+                     "samples_per_second", "git_commit", "created")   # what the ledger keeps of a checkpoint
 DEFAULT_EPISODES = 20           # evaluation episodes per cell (the paper ran 10)
 COLLECT_SPLIT = "in"            # demonstrations come from the collection area, as in the paper
 COLLECT_SEED = 0                # scene seeds 0… for demonstrations …
@@ -505,8 +507,11 @@ def record_measurements(exp: Experiment, root: Path, ledger: dict) -> dict:
             cells[cell.name] = {key: report.get(key) for key in
                                 ("successes", "episodes", "ci95", "seed", "failures_by_stage")}
         config = read_json(artifacts.checkpoint(cell) / "config.json")
-        if config is not None:    # trained here (the root's artifacts do not travel between machines)
-            checkpoints[cell.checkpoint_name] = {"machine": cpu_name(), **config.get("provenance", {})}
+        provenance = (config or {}).get("provenance", {})
+        if config is not None and provenance.get("complete", True):   # a partial one is work, not a result
+            # trained here: the root's artifacts do not travel between machines
+            checkpoints[cell.checkpoint_name] = {"machine": cpu_name(), **{
+                key: provenance[key] for key in LEDGER_PROVENANCE if key in provenance}}
     return {"cells": dict(sorted(cells.items())), "checkpoints": dict(sorted(checkpoints.items()))}
 
 
@@ -629,6 +634,9 @@ def results_markdown(exp: Experiment, ledger: dict, paper: dict, options: RunOpt
               f"DEMOS, the next ones are its validation episodes); evaluation episodes per cell: "
               f"{', '.join(map(str, eval_ns)) or MISSING} (the paper: {paper['trials_per_cell']}).",
               f"- Machine (the one writing this file; each checkpoint's training machine and device is below): {machine()}.",
+              f"- Cells accumulate in `{LEDGER_NAME}` beside this file, from every machine that ran some: each "
+              f"cell's dataset was collected there by the demonstrator of that day, so cells of different "
+              f"dates rest on demonstrations of different demonstrator versions.",
               f"- Written: {time.strftime('%Y-%m-%d %H:%M %Z')}.", "",
               "## Checkpoints", ""]
     built, needed = checkpoint_rows(exp, ledger), len({c.checkpoint_name for c in exp.cells})
