@@ -480,6 +480,7 @@ def read_results(exp: Experiment, root: Path = DEFAULT_ROOT, ledger: dict | None
 
 
 def ledger_results(exp: Experiment, ledger: dict) -> dict[Cell, CellResult]:
+    """The experiment's cells that the ledger holds a measurement of."""
     results = {}
     for cell in exp.cells:
         entry = ledger["cells"].get(cell.name)
