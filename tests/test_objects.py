@@ -42,6 +42,20 @@ def regenerated(tmp_path_factory) -> Path:
     return out
 
 
+def assert_same_convex_pieces(committed: Path, regenerated: Path) -> None:
+    """Each collision piece is the convex hull of its points. Qhull's floating point differs
+    between CPUs (AMD vs Intel), and with it the order it lists the points in and how it splits a
+    flat facet into triangles; the pieces are the same when their points are."""
+    ours, theirs = read_obj_parts(committed), read_obj_parts(regenerated)
+    assert sorted(ours) == sorted(theirs), f"{committed.name} is stale: its pieces differ"
+    for name in ours:
+        a, b = ours[name].vertices, theirs[name].vertices
+        assert {tuple(v) for v in np.round(a, 6)} == {tuple(v) for v in np.round(b, 6)}, \
+            f"{committed.name}: piece {name} is stale: run python -m shared.objects.generate"
+        assert len(ours[name].faces) == len(theirs[name].faces)
+        assert ConvexHull(a).volume == pytest.approx(ConvexHull(b).volume, rel=1e-9)
+
+
 def test_generate_reproduces_committed_files(regenerated):
     written = sorted(p.relative_to(regenerated) for p in regenerated.rglob("*") if p.is_file())
     assert written, "generate wrote nothing"
@@ -54,6 +68,8 @@ def test_generate_reproduces_committed_files(regenerated):
         if relative.suffix == ".png":  # encoders may differ; the pixels must not
             assert np.array_equal(cv2.imread(str(committed)),
                                   cv2.imread(str(regenerated / relative)))
+        elif relative.name.endswith("_collision.obj"):
+            assert_same_convex_pieces(committed, regenerated / relative)
         else:
             assert committed.read_bytes() == (regenerated / relative).read_bytes(), \
                 f"{relative} is stale: run python -m shared.objects.generate"
