@@ -27,6 +27,19 @@ def wait_for(pred, timeout=5.0, step=0.01):
     return False
 
 
+def stream_until(bus, samples: list[tuple[str, object]], received, timeout: float = 10.0) -> bool:
+    """Put the samples again every 0.25 s until ``received()``, as a camera and the robot stream
+    them: Zenoh drops a put under congestion (a 1280x720 RGB-D frame is several MB), so one put
+    alone may never arrive."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for key, value in samples:
+            bus.put(key, value)
+        if wait_for(received, timeout=0.25):
+            return True
+    return False
+
+
 def a_frame(seq=1):
     return CameraFrame("left", seq, 0.5, np.full((3, 4, 3), seq, np.uint8), np.ones((3, 4), np.float32), np.eye(3), np.eye(4))
 

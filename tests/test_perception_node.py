@@ -12,7 +12,7 @@ from services.perception.node import PerceptionConfig, PerceptionNode
 from shared.errors import RemoteError
 from shared.geometry import transform_from_pose
 from shared.messages import RobotState
-from tests.test_bus import wait_for
+from tests.test_bus import stream_until, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -44,9 +44,8 @@ def test_node_answers_locate_and_pose_through_the_router(node, bus, captures):
     detections = []
     got = threading.Event()
     bus.subscribe(keys.perception_detection, lambda value, _key: (detections.append(value), got.set()))
-    bus.put(keys.robot_state, _robot_state(present.joints))
-    bus.put(keys.camera("left"), present.frame)
-    assert wait_for(lambda: node.frames > 0 and node.health_details()["robot_state"])
+    assert stream_until(bus, [(keys.robot_state, _robot_state(present.joints)), (keys.camera("left"), present.frame)],
+                         lambda: node.frames > 0 and node.health_details()["robot_state"])
 
     reply = bus.query(keys.perception_pose, {"object": "barcode scanner"}, timeout=20)
     assert reply["object"] == "scanner" and reply["frame"] == "world"
@@ -72,8 +71,8 @@ def test_node_answers_locate_and_pose_through_the_router(node, bus, captures):
         bus.query(keys.perception_locate, {}, timeout=10)
     assert error.value.code == "bad_request"
 
-    bus.put(keys.camera("left"), absent.frame)
-    assert wait_for(lambda: node.health_details()["last_frame_seq"] == absent.frame.seq)
+    assert stream_until(bus, [(keys.camera("left"), absent.frame)],
+                         lambda: node.health_details()["last_frame_seq"] == absent.frame.seq)
     with pytest.raises(RemoteError) as error:
         bus.query(keys.perception_locate, {"object": "scanner"}, timeout=20)
     assert error.value.code == "not_found"

@@ -13,7 +13,7 @@ from shared.errors import RemoteError
 from shared.messages import CameraFrame, JointTrajectory, RobotState
 from shared.objects.scenes import make_scene
 from shared.robot import description as d
-from tests.test_bus import wait_for
+from tests.test_bus import stream_until
 
 
 @pytest.fixture(scope="module")
@@ -52,9 +52,8 @@ def test_the_node_plans_through_the_router(node, bus, capture):
         bus.query(keys.planner_plan, request, timeout=20)
     assert error.value.code == "no_robot_state"
 
-    bus.put(keys.robot_state, _state(q))
-    bus.put(keys.camera("left"), frame)
-    assert wait_for(lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
+    assert stream_until(bus, [(keys.robot_state, _state(q)), (keys.camera("left"), frame)],
+                        lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
 
     ranked = bus.query(keys.planner_pre_manipulation, request, timeout=20)
     assert ranked["category"] == "cylinder" and ranked["hands"] == ["right"]
@@ -87,9 +86,8 @@ def test_the_node_plans_through_the_router(node, bus, capture):
 def test_bad_requests_get_clear_errors(node, bus, capture):
     scene, frame, q = capture
     keys = bus.keys
-    bus.put(keys.robot_state, _state(q))
-    bus.put(keys.camera("left"), frame)
-    assert wait_for(lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
+    assert stream_until(bus, [(keys.robot_state, _state(q)), (keys.camera("left"), frame)],
+                        lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
     cases = [
         (b'{"object": "cup", "position": [NaN, 0, 0.75]}', "bad_request", "finite"),
         ({"object": "cup", "position": [0.5, -0.2]}, "bad_request", "3 numbers"),
