@@ -107,6 +107,7 @@ class Turns:
 
     pivot: np.ndarray            # (3,) object frame, m
     angles: tuple[float, ...]    # rad, 0 first
+    fallback: bool = False       # turned variants only where no straight one is reachable
 
     def transform(self, angle: float) -> np.ndarray:
         """4x4 in the object frame: the turn by `angle` about the vertical through the pivot."""
@@ -117,7 +118,7 @@ class Turns:
         return T
 
     def mirrored(self) -> "Turns":
-        return Turns(_MIRROR @ self.pivot, tuple(-a for a in self.angles))
+        return Turns(_MIRROR @ self.pivot, tuple(-a for a in self.angles), self.fallback)
 
 
 NO_TURNS = Turns(np.zeros(3), (0.0,))
@@ -131,11 +132,17 @@ class CandidateSpec:
     name: str
     about: str
     hands: Mapping[str, HandOffset]
-    turns: Turns = NO_TURNS
+    turns: Turns = NO_TURNS          # of the hand the data names
+    mirrored_hand: str | None = None  # a bimanual candidate's other hand: it turns mirrored
 
     @property
     def sides(self) -> tuple[str, ...]:
         return tuple(side for side in d.SIDES if side in self.hands)
+
+    def hand_turns(self, side: str) -> Turns:
+        """One hand's turns: a bimanual candidate's mirrored hand turns the other way about its
+        own (mirrored) pivot, so that the two hands turn alike, as a person's do."""
+        return self.turns.mirrored() if side == self.mirrored_hand else self.turns
 
 
 def _axes(fingers, normal) -> np.ndarray:
@@ -181,7 +188,10 @@ def _turns_from_json(data: dict | None, where: str) -> Turns:
         raise ValueError(f"{where}: turns need a pivot, deg [low <= 0 <= high] and step_deg > 0")
     degrees = sorted(set(np.arange(0.0, high + 1e-9, step)) | set(-np.arange(0.0, -low + 1e-9, step)),
                      key=lambda a: (abs(a), a))
-    return Turns(pivot, tuple(math.radians(a) for a in degrees))
+    fallback = data.get("fallback", False)
+    if not isinstance(fallback, bool):
+        raise ValueError(f"{where}: turns' fallback must be true or false")
+    return Turns(pivot, tuple(math.radians(a) for a in degrees), fallback)
 
 
 def _candidate_specs_from_json(category: str, data: dict, default_standoff: float) -> list[CandidateSpec]:
@@ -194,9 +204,8 @@ def _candidate_specs_from_json(category: str, data: dict, default_standoff: floa
         turns = _turns_from_json(item.get("turns"), where)
         about = item.get("about", "")
         if item.get("bimanual", False):
-            if turns is not NO_TURNS:
-                raise ValueError(f"{where}: a bimanual candidate cannot turn")
-            out.append(CandidateSpec(category, item["name"], about, {hand: offset, other: offset.mirrored()}))
+            out.append(CandidateSpec(category, item["name"], about, {hand: offset, other: offset.mirrored()},
+                                     turns, other))
             continue
         out.append(CandidateSpec(category, item["name"], about, {hand: offset}, turns))
         if item.get("mirror", False):
@@ -416,23 +425,28 @@ def _variant_angles(symmetry, count: int) -> np.ndarray:
 def pre_manipulation_variants(T_object, spec: CandidateSpec, symmetry=None, *,
                               scorer: Scorer = reach_cost, continuous_steps: int = 36) -> list[PreManipulation]:
     """Every variant (symmetry rotation × the candidate's turns) of one candidate for the placed
-    object, best (lowest cost, summed over the hands) first; ties keep the variant nearest the
-    object's own frame."""
+    object, best (lowest cost, summed over the hands) first, the reachable straight ones before
+    turned ones where the turns are a fallback; ties keep the variant nearest the object's own
+    frame."""
     T_object = _checked_pose(T_object)
     rotations = (np.eye(3)[None] if symmetry is None else symmetry.rotations(continuous_steps))
     angles = _variant_angles(symmetry, continuous_steps)
     turns = spec.turns.angles
-    # Every variant's object frame (K = symmetries × turns): T_o · S_k · Turn_j, then · ΔT.
+    # Every variant's frame per hand (K = symmetries × turns): T_o · S_k · Turn_j, then · ΔT.
     T_sym = np.repeat(T_object[None], len(rotations), axis=0)
     T_sym[:, :3, :3] = T_object[:3, :3] @ rotations
-    T_var = np.einsum("kij,tjl->ktil", T_sym, np.array([spec.turns.transform(a) for a in turns])).reshape(-1, 4, 4)
-    poses = {side: T_var @ off.delta for side, off in spec.hands.items()}
-    grasps = {side: T_var @ off.grasp for side, off in spec.hands.items()}
+    T_var = {side: np.einsum("kij,tjl->ktil", T_sym, np.array([spec.hand_turns(side).transform(a) for a in
+                                                                spec.hand_turns(side).angles])).reshape(-1, 4, 4)
+             for side in spec.hands}
+    poses = {side: T_var[side] @ off.delta for side, off in spec.hands.items()}
+    grasps = {side: T_var[side] @ off.grasp for side, off in spec.hands.items()}
     cost = sum(scorer_batch(scorer, side, P) for side, P in poses.items())
     k_index = np.repeat(np.arange(len(rotations)), len(turns))
     t_index = np.tile(np.arange(len(turns)), len(rotations))
     nearness = np.minimum(angles[k_index], 2 * np.pi - angles[k_index]) + np.abs(np.array(turns)[t_index])
-    order = np.lexsort((nearness, np.round(cost, 9)))
+    # fallback turns: every reachable straight variant comes before the turned ones
+    turned = (np.array(turns)[t_index] != 0.0) & spec.turns.fallback
+    order = np.lexsort((nearness, np.round(cost, 9), turned, cost >= UNREACHABLE))
     standoff = {side: off.standoff for side, off in spec.hands.items()}
     return [PreManipulation(spec.category, spec.name, spec.sides, {s: poses[s][i] for s in spec.sides},
                             {s: grasps[s][i] for s in spec.sides}, int(k_index[i]), float(angles[k_index[i]]),

@@ -383,3 +383,17 @@ def test_a_candidate_by_the_wrist_singularity_yields_to_a_comfortable_one(planne
     assert ranked[0].pose.name == "shoulder" and ranked[0].margin >= comfortable
     first = planner.rank_candidates(object_goal(scene), q, first_only=True)
     assert first[0].pose.name == "shoulder"
+
+
+def test_the_trays_turned_hook_is_taken_only_where_the_straight_one_is_out_of_reach(planner, world):
+    """Tray seed 33: the right shoulder would pass its 178 degree limit for the straight hook's
+    grasp, and both hands turn alike (fallback turns); seed 0 reaches the straight hook, and
+    keeps it although turned variants would leave more room."""
+    turns = pm_data.candidate_specs("tray", ["left", "right"])[0].turns
+    assert turns.fallback and len(turns.angles) > 1
+    for seed, straight in ((0, True), (33, False)):
+        scene = make_scene("lift_tray", "in", seed)
+        q = observe(planner, world, scene)
+        best = planner.rank_candidates(object_goal(scene), q)[0]
+        assert best.reachable, (seed, best.reason)
+        assert (best.pose.turn == 0.0) == straight, (seed, best.pose.turn)

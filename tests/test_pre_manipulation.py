@@ -110,6 +110,31 @@ def test_the_tray_gives_each_hand_its_own_end(yaw):
     assert best.poses["left"][:3, 2] @ [0, -1, 0] > 0.95
 
 
+def test_a_bimanual_candidates_hands_turn_alike():
+    """The tray's hands may turn about the vertical through their fingertips (a person takes a
+    tray's ends at a slant too): in every variant the left hand's grasp is the mirror image of
+    the right one's in the object's (symmetry-rotated) frame, whatever the turn."""
+    spec = pm.candidate_specs("tray", ["left", "right"])[0]
+    assert len(spec.turns.angles) > 1
+    T_o = yaw_pose(0.5, 0.05, 0.75, 0.1)
+    variants = pm.pre_manipulation_variants(T_o, spec, load_catalog().get("tray").symmetry)
+    assert {round(v.turn, 6) for v in variants} == {round(a, 6) for a in spec.turns.angles}
+    # fallback turns: the reachable straight variants come first, whatever the turned ones cost
+    assert spec.turns.fallback and variants[0].reachable and variants[0].turn == 0.0
+    first_turned = next(i for i, v in enumerate(variants) if v.turn != 0.0)
+    assert all(v.turn == 0.0 for v in variants[:first_turned]) and variants[first_turned - 1].reachable
+    mirror = np.diag([1.0, -1.0, 1.0])
+    for v in variants:
+        T_frame = T_o @ make_transform(rpy_to_matrix((0.0, 0.0, v.symmetry_angle)), (0.0, 0.0, 0.0))
+        right, left = (np.linalg.inv(T_frame) @ v.grasps[side] for side in ("right", "left"))
+        np.testing.assert_allclose(left[:3, 3], mirror @ right[:3, 3], atol=1e-9)
+        for column in (0, 2):  # fingers, normal
+            np.testing.assert_allclose(left[:3, column], mirror @ right[:3, column], atol=1e-9)
+        if v.turn:
+            straight = [u for u in variants if u.variant == v.variant and u.turn == 0.0][0]
+            assert rotation_angle(straight.grasps["right"][:3, :3], v.grasps["right"][:3, :3]) == \
+                pytest.approx(abs(v.turn), abs=1e-9)
+
 def test_symmetric_objects_get_a_variant_the_arm_reaches():
     """The geometric reach score picks variants that IK reaches, across every task's
     collection and position-test rectangles (IK only: collisions are the planner's)."""

@@ -350,6 +350,8 @@ class Planner:
         for variant in within:
             if len(valid) >= self.config.variants_per_candidate or tried >= MAX_VARIANTS_TRIED:
                 break
+            if spec.turns.fallback and variant.turn != 0.0 and valid:
+                break  # a straight variant is valid (they come first): the turned ones are not needed
             tried += 1
             solutions, report = self._solve_poses(variant.poses, q_start, env, "palm", wanted=1)
             if not solutions:
