@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from deploy.graph import ServiceSpec
 from deploy.launcher import Launcher, LaunchOptions, free_port
-from ofa.expert import FPS, Expert
+from ofa.expert import FPS, Expert, servo_seeds
 from shared.bus import Bus
 from shared.errors import OfaError
 from shared.geometry import pose_from_transform, transform_from_pose
@@ -117,7 +117,8 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     for k, step in enumerate(steps):
         frame, state = recorder.at(t)
         seq = seq_base + k
-        bus.put(bus.keys.robot_servo, ServoTarget(seq, t, 1.0 / FPS, "palm", list(pm.sides), step.poses[None], step.hands[None]))
+        bus.put(bus.keys.robot_servo, ServoTarget(seq, t, 1.0 / FPS, "palm", list(pm.sides), step.poses[None],
+                                                  step.hands[None], servo_seeds(step)))
         command = recorder.command(seq)  # the action is what went out on the bus
         action = np.concatenate([command.poses[0], command.hands[0]], axis=1).astype(np.float32)
         writer.add_frame({

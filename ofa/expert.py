@@ -9,7 +9,9 @@ and the object somewhere in the task's collection rectangle. The expert
    servo's local IK to jump between arm configurations), kept off the table and clear of the
    object, and streamed as the palm poses it passes through. Where no such path exists (an arm
    that must swing far round, as for the tray's ends), the hand follows the planner's
-   collision-free path to the same arm configuration instead — then
+   collision-free path to the same arm configuration instead, its poses sent with the arm
+   configurations they came from (the servo's IK starts there, so that it keeps to the path's
+   branch where it lingers by the wrist singularity) — then
 2. **manipulates** from T_m: approaches the grasp along the palm normal, closes the hand,
    lifts (by its category's ``shared.pre_manipulation.manipulation_lift``, which the planner
    guarantees is reachable from T_m) and holds (phase 1). This end trajectory is the same
@@ -55,7 +57,6 @@ ARRIVAL_OBJECT_CLEARANCE = 0.01  # m the arm and hand keep from the object on th
 OBJECT_POINTS = 4000             # surface points of the object model the arrival is checked against
 PLANNED_ARRIVAL_GOALS = 2        # arm configurations at T_m the planner is asked for a path to, at most
 PLANNED_ARRIVAL_TRIES = 2        # planner calls per configuration (its paths are random)
-SERVO_TRACKING_TOLERANCE = 0.2   # rad the servo's IK may stray from a planned joint path
 MAX_PACED_FRAMES = 4 * FPS       # the slowest a move after the arrival is drawn out to
 
 # (side, q_start (24,), q_goal (6,): that arm's joints) → (K, 6) collision-free joint waypoints
@@ -70,6 +71,7 @@ class ExpertStep:
     hands: np.ndarray     # (2, 6) finger actuator targets (rad)
     phase: int            # 0 arrival, 1 manipulation
     segment: str = ""     # arrive | descend | approach | close | lift | hold
+    arm_seeds: np.ndarray | None = None   # (2, 6) the arrival's arm configuration (ServoTarget.arm_seeds)
 
 
 @dataclass(frozen=True)
@@ -200,7 +202,7 @@ class Expert:
             squeezed = {s: _translate(grasps[s], grasps[s][:3, 2] * prog.squeeze) for s in pm.sides}
             lifted = {s: _translate(squeezed[s], self.lift) for s in pm.sides}
             try:
-                arrival, above, descent_frames = self._arrival(kinematics, q_start, pm, n_arrive, speed,
+                arrival, arrival_q, above, descent_frames = self._arrival(kinematics, q_start, pm, n_arrive, speed,
                                                  {s: (pm.poses[s], grasps[s], squeezed[s], lifted[s]) for s in pm.sides},
                                                  object_tree, collision_free)
                 break
@@ -219,7 +221,7 @@ class Expert:
             ("hold", 1, {s: (lifted[s], lifted[s]) for s in pm.sides}, self._frames(prog.hold_s), closure),
         ]
         segments = [("arrive", 0, arrival, None)]
-        q = _servo_path(kinematics, q_start, pm.sides, arrival)[0][-1]
+        q = _servo_path(kinematics, q_start, pm.sides, arrival)[0][-1] if arrival_q is None else arrival_q[-1]
         for name, phase, ends, n, hand_goal in moves:
             if n == 0:
                 continue
@@ -229,6 +231,8 @@ class Expert:
         current = {s: start_palms[s] for s in d.SIDES}
         for name, phase, paths, hand_goal in segments:
             n = len(next(iter(paths.values())))
+            seeds = arrival_q[:, np.r_[d.arm_slice("left"), d.arm_slice("right")]].reshape(-1, 2, 6) \
+                if name == "arrive" and arrival_q is not None else [None] * n
             start = hands.copy()
             timing = prog.close_timing if name == "close" else np.array([[0.0, 1.0]] * 6)
             for k in range(n):
@@ -239,7 +243,7 @@ class Expert:
                     if hand_goal is not None:
                         i = d.SIDES.index(s)
                         hands[i] = start[i] + alpha * (hand_goal - start[i])
-                steps.append(ExpertStep(_pose_rows(current), hands.copy(), phase, name))
+                steps.append(ExpertStep(_pose_rows(current), hands.copy(), phase, name, seeds[k]))
         return steps, pm
 
     def _object_tree(self, T_object: np.ndarray) -> cKDTree:
@@ -254,7 +258,8 @@ class Expert:
         down onto T_m. Lower starts of the descent are tried when the higher ones are out of
         reach or bring the palm too near the table on the way; with ``collision_free``, the
         planner's path to the highest start is the last resort. Returns the palm poses of the
-        way, where the descent starts, and the descent's frames at the program's pace."""
+        way, its (K, 24) configurations where it is the planner's (else None), where the descent
+        starts, and the descent's frames at the program's pace."""
         prog = self.program
         problems = []
         tries = [(h, None) for h in (prog.descend, prog.descend / 2, 0.0)]
@@ -265,17 +270,18 @@ class Expert:
             # what follows the arrival, densely: the arm must follow it without a wrist flip
             follow = {s: _dense([above[s], *then[s]]) for s in pm.sides}
             try:
-                path = self._joint_path(kinematics, q_start, pm.sides, above, n, follow, object_tree, planned)
+                path, configurations = self._joint_path(kinematics, q_start, pm.sides, above, n, follow,
+                                                        object_tree, planned)
             except ValueError as exc:
                 problems.append(f"{height * 100:.0f} cm above T_m{' (planned)' if planned else ''}: {exc}")
                 continue
             frames = self._frames(prog.descend_s / speed) if height > 0 else 0
-            return path, above, frames
+            return path, configurations if planned else None, above, frames
         raise ValueError("the demonstrator cannot reach T_m: " + "; ".join(problems))
 
     def _joint_path(self, kinematics, q_start: np.ndarray, sides, goals: dict, n: int,
                     then: dict | None = None, object_tree: cKDTree | None = None,
-                    collision_free: CollisionFreePath | None = None) -> dict[str, list]:
+                    collision_free: CollisionFreePath | None = None) -> tuple[dict[str, list], np.ndarray]:
         """Per arm: palm poses along a min-jerk joint-space path from ``q_start`` to an IK
         solution for ``goals[side]``, bent through a random via point. Of the arm's IK solutions
         (from the start, the initial pose and a fixed set of other seeds), the nearest one whose
@@ -283,15 +289,18 @@ class Expert:
         (``object_tree``: its surface points), and from which the poses in ``then[side]`` (what
         the hand does next) stay in reach, is taken. With ``collision_free``, the arm follows the
         planner's path to the nearest such solutions instead (the planner checks the table and
-        the object; the palm may pass nearer the table than ARRIVAL_CLEARANCE)."""
-        palms = {}
+        the object; the palm may pass nearer the table than ARRIVAL_CLEARANCE). Also returns the
+        (K, 24) configurations along the way (both arms; the servo is seeded with them where the
+        planner's path is taken)."""
+        palms, paths = {}, {}
         for side in sides:
             arm = d.arm_slice(side)
             solutions = self._goal_configurations(kinematics, side, goals[side], q_start, (then or {}).get(side, ()))
             if not solutions:
                 raise ValueError(f"no IK for the {side} hand from which the manipulation stays in reach")
             if collision_free is not None:
-                palms[side] = self._planned_arm_path(kinematics, side, q_start, solutions, n, collision_free, object_tree)
+                palms[side], paths[side] = self._planned_arm_path(kinematics, side, q_start, solutions, n,
+                                                                  collision_free, object_tree)
                 continue
             found = None
             for q_goal in solutions:
@@ -308,6 +317,7 @@ class Expert:
                         if (min(T[2, 3] for T in poses) >= TABLE.top_z + ARRIVAL_CLEARANCE
                                 and _clear_of_object(side, path, object_tree)):
                             found = poses
+                            paths[side] = path
                             break
                     if found is not None:
                         break
@@ -319,13 +329,20 @@ class Expert:
             palms[side] = found
         # each arm's path was stretched to its own speed limit: the earlier one waits at its goal
         n_max = max(len(poses) for poses in palms.values())
-        return {side: poses + [poses[-1]] * (n_max - len(poses)) for side, poses in palms.items()}
+        configurations = np.repeat(np.asarray(q_start, dtype=np.float64)[None], n_max, axis=0)
+        for side, path in paths.items():
+            arm = d.arm_slice(side)
+            configurations[:len(path), arm] = path[:, arm]
+            configurations[len(path):, arm] = path[-1, arm]
+        return {side: poses + [poses[-1]] * (n_max - len(poses)) for side, poses in palms.items()}, configurations
 
     @classmethod
     def _planned_arm_path(cls, kinematics, side: str, q_start: np.ndarray, solutions, n: int,
-                          collision_free: CollisionFreePath, object_tree: cKDTree | None) -> list[np.ndarray]:
-        """Palm poses along the planner's collision-free path to the nearest of ``solutions``
-        it finds one to, in min-jerk time."""
+                          collision_free: CollisionFreePath, object_tree: cKDTree | None
+                          ) -> tuple[list[np.ndarray], np.ndarray]:
+        """Palm poses and (K, 24) configurations along the planner's collision-free path to the
+        nearest of ``solutions`` it finds one to, in min-jerk time. The servo, seeded with the
+        configurations, follows it also where it lingers by the wrist singularity."""
         arm, problems = d.arm_slice(side), []
         for q_goal in solutions[:PLANNED_ARRIVAL_GOALS]:
             for _ in range(PLANNED_ARRIVAL_TRIES):
@@ -338,10 +355,8 @@ class Expert:
                 poses = [kinematics.frame_pose(q, d.palm_frame(side)) for q in path]
                 if not _clear_of_object(side, path, object_tree):
                     problems.append("its path passes too near the object")
-                elif not _servo_follows(kinematics, side, q_start, path, poses):
-                    problems.append("the servo cannot follow its path (it passes the wrist singularity)")
                 else:
-                    return poses
+                    return poses, path
         raise ValueError(f"the planner finds no way for the {side} arm: " + "; ".join(problems))
 
     @staticmethod
@@ -475,15 +490,6 @@ def _paced(kinematics, q_start: np.ndarray, ends: dict, n: int) -> tuple[dict[st
         n = min(int(np.ceil(n * ratio)), MAX_PACED_FRAMES)
 
 
-def _servo_follows(kinematics, side: str, q_start: np.ndarray, path: np.ndarray, poses) -> bool:
-    """Whether the robot's servo, solving IK for each palm pose seeded from the last solution,
-    stays on the joint ``path``. A planned path may linger by the wrist singularity, where the
-    servo's IK drifts to another split of joints 4 and 6 and on to a joint limit."""
-    q, reached = _servo_path(kinematics, q_start, [side], {side: list(poses)})
-    arm = d.arm_slice(side)
-    return reached and float(np.max(np.abs(q[:, arm] - np.asarray(path)[:, arm]))) <= SERVO_TRACKING_TOLERANCE
-
-
 @cache
 def _arm_model():
     from services.planner.robot_model import PlannerRobot
@@ -525,6 +531,11 @@ def _translate(T: np.ndarray, offset) -> np.ndarray:
     out = T.copy()
     out[:3, 3] += offset
     return out
+
+
+def servo_seeds(step: ExpertStep) -> np.ndarray:
+    """The step's ``ServoTarget.arm_seeds`` (1, 2, 6), or (0, 2, 6) where it has none."""
+    return np.zeros((0, 2, 6)) if step.arm_seeds is None else np.asarray(step.arm_seeds, dtype=np.float64)[None]
 
 
 def _pose_rows(palms: dict[str, np.ndarray]) -> np.ndarray:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ofa.expert import FPS, Expert, ExpertStep
+from ofa.expert import FPS, Expert, ExpertStep, servo_seeds
 from services.robot.controller import RobotController
 from services.sim.world import SimWorld
 from shared.geometry import transform_from_pose
@@ -44,7 +44,8 @@ class LocalRobot:
 
     def servo(self, step: ExpertStep, sides) -> None:
         self.seq += 1
-        msg = ServoTarget(self.seq, self.world.time, 1.0 / FPS, "palm", list(sides), step.poses[None], step.hands[None])
+        msg = ServoTarget(self.seq, self.world.time, 1.0 / FPS, "palm", list(sides), step.poses[None], step.hands[None],
+                          servo_seeds(step))
         self.controller.start_servo(msg, self.world.time)
         last = self.controller.last_target if self.controller.last_target is not None else self.world.joint_state()[0]
         self.controller.run_servo(msg, last, self.step)
@@ -104,7 +105,7 @@ def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in",
         obj = world.object_poses()[expert.object.name]
         status = detector.update(world.time, obj["position"], obj["quaternion_xyzw"])
     return {"task": task, "seed": seed, "success": status.success, "status": status.to_json(),
-            "steps": len(steps), "pre_manipulation": pm.name, "ik_error": robot.controller.last_error,
+            "steps": len(steps), "pre_manipulation": pm.name, "turn_deg": round(float(np.degrees(pm.turn)), 3), "ik_error": robot.controller.last_error,
             "sides": list(pm.sides), "hands": task_spec(task).hands}
 
 

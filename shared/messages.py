@@ -6,6 +6,8 @@ rejected where it is built or decoded, never deep inside a consumer.
 
 from __future__ import annotations
 
+from dataclasses import field
+
 import numpy as np
 
 from shared.codec import message
@@ -142,7 +144,7 @@ class JointTrajectory:
         return float(self.time[-1] - self.time[0])
 
 
-@message("servo_target", version=1)
+@message("servo_target", version=2)
 class ServoTarget:
     """Cartesian targets streamed to the robot (policy or expert → robot): a sequence at ``dt``.
 
@@ -150,7 +152,11 @@ class ServoTarget:
     hand's ``frame`` ("palm", the policy's frame, or "wrist", the flange); ``hands`` (K, 2, 6)
     finger actuator targets in radians (Inspire order). ``sides`` says which arms move (the
     other holds). In realtime the robot follows the sequence in time; in lockstep it executes
-    all K steps and then reports ``servo_done = seq`` in its state.
+    all K steps and then reports ``servo_done = seq`` in its state. ``arm_seeds`` (K, 2, 6), or
+    (0, 2, 6) for none: the arm configuration each pose came from, where the sender planned in
+    joint space; the servo's IK starts there instead of at its last target, and so stays on
+    that path's branch through the wrist singularity, where a small palm motion turns joints 4
+    and 6 far and IK from the last target may drift to another split of them.
     """
 
     seq: int
@@ -160,10 +166,15 @@ class ServoTarget:
     sides: list
     poses: np.ndarray
     hands: np.ndarray
+    arm_seeds: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 6)))
 
     def __post_init__(self):
         _check_shape("poses", self.poses, (None, 2, 7))
         _check_shape("hands", self.hands, (self.poses.shape[0], 2, 6))
+        if len(self.arm_seeds):
+            _check_shape("arm_seeds", self.arm_seeds, (self.poses.shape[0], 2, 6))
+        else:
+            _check_shape("arm_seeds", self.arm_seeds, (0, 2, 6))
         _require(self.poses.shape[0] >= 1, "a servo target needs at least one step")
         _require(self.dt > 0, f"dt must be > 0, got {self.dt}")
         _require(self.frame in ("palm", "wrist"), f"frame must be palm or wrist, got {self.frame!r}")

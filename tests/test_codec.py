@@ -13,7 +13,7 @@ from hypothesis.extra import numpy as hnp
 
 from shared import codec
 from shared.codec import CodecError, decode, encode, message
-from shared.messages import CameraFrame
+from shared.messages import CameraFrame, ServoTarget
 
 
 @message("test_blob", version=3)
@@ -92,6 +92,18 @@ def test_message_validation_rejects_bad_shapes_at_build_and_decode():
             d["shape"], d["nbytes"] = [4, 5], 4 * 5 * 4
     with pytest.raises(CodecError, match="invalid camera_frame message: depth has shape"):
         decode(_rebuild(good, header, data_start))
+
+
+
+def test_servo_targets_carry_arm_seeds_or_none():
+    poses, hands = np.zeros((3, 2, 7)), np.zeros((3, 2, 6))
+    plain = decode(encode(ServoTarget(1, 0.0, 0.1, "palm", ["right"], poses, hands)), ServoTarget)
+    assert plain.arm_seeds.shape == (0, 2, 6)
+    seeds = np.arange(36, dtype=np.float64).reshape(3, 2, 6)
+    seeded = decode(encode(ServoTarget(2, 0.0, 0.1, "palm", ["right"], poses, hands, seeds)), ServoTarget)
+    np.testing.assert_array_equal(seeded.arm_seeds, seeds)
+    with pytest.raises(ValueError, match="arm_seeds has shape"):
+        ServoTarget(3, 0.0, 0.1, "palm", ["right"], poses, hands, seeds[:2])
 
 
 # ------------------------------------------------------------------ malformed payloads

@@ -201,6 +201,16 @@ def test_where_no_joint_space_arrival_is_clear_the_planners_path_is_taken(world,
     for side in ("left", "right"):
         np.testing.assert_allclose(steps[k].poses[d.SIDES.index(side), :3], pm.poses[side][:3, 3], atol=0.01)
     assert all(s.phase == 0 for s in steps[:k])
+    # Each arrival pose goes out with the configuration it came from (the servo starts its IK
+    # there, and keeps to the planned path by the wrist singularity); later steps have none.
+    arrival = [s for s in steps if s.segment == "arrive"]
+    assert arrival and all(s.arm_seeds is None for s in steps[len(arrival):])
+    for step in arrival[::5]:
+        q = q_start.copy()
+        for side in ("left", "right"):
+            q[d.arm_slice(side)] = step.arm_seeds[d.SIDES.index(side)]
+            palm = kinematics.frame_pose(q, d.palm_frame(side))
+            np.testing.assert_allclose(palm[:3, 3], step.poses[d.SIDES.index(side), :3], atol=1e-6)
 
 
 def test_ofa_expert_reports_each_placement_and_fails_when_one_fails(tmp_path):

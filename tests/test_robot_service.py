@@ -158,3 +158,39 @@ def test_sim_publishes_camera_frames_with_intrinsics_and_extrinsics(runtime, bus
     kin = robot_kinematics()
     np.testing.assert_allclose(f.T_world_camera, kin.frame_pose(d.initial_configuration(), d.HEAD_CAMERA_LEFT), atol=1e-4)
     assert 0.3 < np.median(f.depth[f.depth > 0]) < 3.0
+
+
+def flipped_wrist(q: np.ndarray, side: str) -> np.ndarray:
+    """The other wrist branch of ``q`` for the same palm pose: joint 4 and 6 half a turn round,
+    joint 5 mirrored."""
+    out = np.array(q, dtype=np.float64)
+    j4, j5, j6 = (d.arm_slice(side).start + i for i in (3, 4, 5))
+    out[j4] += -np.pi if out[j4] > 0 else np.pi
+    out[j5] = -out[j5]
+    out[j6] += -np.pi if out[j6] > 0 else np.pi
+    return out
+
+
+def test_the_servo_starts_its_ik_at_the_arm_seeds_it_is_sent():
+    """A sender that planned in joint space (the demonstrator's arrival) sends each pose's arm
+    configuration; the servo's IK then keeps to that branch, where IK from its last target
+    would stay on another one. NaN seeds are refused like NaN poses."""
+    from services.robot.controller import RobotController
+    from services.robot.safety import SafetyError
+
+    kinematics, q0 = robot_kinematics(), d.initial_configuration()
+    other = flipped_wrist(q0, "right")
+    palm = kinematics.frame_pose(q0, d.palm_frame("right"))
+    np.testing.assert_allclose(kinematics.frame_pose(other, d.palm_frame("right")), palm, atol=1e-8)
+    poses = np.zeros((1, 2, 7))
+    poses[0, 1] = np.concatenate(pose_from_transform(palm))
+    hands = np.zeros((1, 2, 6))
+    seeds = np.stack([other[d.arm_slice("left")], other[d.arm_slice("right")]])[None]
+    arm = d.arm_slice("right")
+    for arm_seeds, expected in ((np.zeros((0, 2, 6)), q0), (seeds, other)):
+        controller = RobotController(kinematics, control_dt=1 / 240)
+        controller.start_servo(ServoTarget(1, 0.0, 1 / 15, "palm", ["right"], poses, hands, arm_seeds), 0.0)
+        np.testing.assert_allclose(controller.servo_step_target(0, q0)[arm], expected[arm], atol=1e-3)
+    with pytest.raises(SafetyError, match="NaN"):
+        RobotController(kinematics, control_dt=1 / 240).start_servo(
+            ServoTarget(2, 0.0, 1 / 15, "palm", ["right"], poses, hands, np.full((1, 2, 6), np.nan)), 0.0)

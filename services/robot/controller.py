@@ -5,7 +5,8 @@ Pure Python (no Zenoh, no driver). Modes:
 - ``idle``: hold where the robot was when it became idle;
 - ``executing``: follow a time-parameterised joint trajectory (cubic Hermite between samples);
 - ``servo``: follow streamed Cartesian wrist targets + finger targets, converted by IK per
-  control tick, rate-limited to the joint velocity limits;
+  control tick (seeded from the sender's arm configurations where it sends them),
+  rate-limited to the joint velocity limits;
 - ``holding``: hold still on request, or because a command went stale or failed;
 - ``estop``: hold and refuse motion until reset.
 
@@ -144,7 +145,11 @@ class RobotController:
             row = d.SIDES.index(side)
             pose = sv.msg.poses[k, row]
             frame = d.palm_frame(side) if sv.msg.frame == "palm" else d.wrist_frame(side)
-            result = self.kinematics.solve_ik(side, transform_from_pose(pose[:3], pose[3:]), target,
+            seed = target
+            if len(sv.msg.arm_seeds):  # the sender's planned configuration: stay on its branch
+                seed = target.copy()
+                seed[d.arm_slice(side)] = sv.msg.arm_seeds[k, row]
+            result = self.kinematics.solve_ik(side, transform_from_pose(pose[:3], pose[3:]), seed,
                                               frame=frame, options=SERVO_IK)
             # An unreachable target still yields the closest pose: follow it, and say so.
             if not result.success:

@@ -82,6 +82,7 @@ def check_trajectory(traj: JointTrajectory) -> np.ndarray:
 def check_servo(msg: ServoTarget) -> None:
     check_finite("servo poses", msg.poses)
     check_finite("servo hand targets", msg.hands)
+    check_finite("servo arm seeds", msg.arm_seeds)
     for side in msg.sides:
         row = d.SIDES.index(side)
         for k, pose in enumerate(msg.poses[:, row]):
