@@ -432,12 +432,16 @@ def pre_manipulation_variants(T_object, spec: CandidateSpec, symmetry=None, *,
     rotations = (np.eye(3)[None] if symmetry is None else symmetry.rotations(continuous_steps))
     angles = _variant_angles(symmetry, continuous_steps)
     turns = spec.turns.angles
-    # Every variant's frame per hand (K = symmetries × turns): T_o · S_k · Turn_j, then · ΔT.
     T_sym = np.repeat(T_object[None], len(rotations), axis=0)
     T_sym[:, :3, :3] = T_object[:3, :3] @ rotations
-    T_var = {side: np.einsum("kij,tjl->ktil", T_sym, np.array([spec.hand_turns(side).transform(a) for a in
-                                                                spec.hand_turns(side).angles])).reshape(-1, 4, 4)
-             for side in spec.hands}
+
+    def frames(side: str) -> np.ndarray:
+        """Each variant's frame for one hand (K = symmetries × turns): T_o · S_k · Turn_j."""
+        hand_turns = spec.hand_turns(side)
+        T_turn = np.array([hand_turns.transform(a) for a in hand_turns.angles])
+        return np.einsum("kij,tjl->ktil", T_sym, T_turn).reshape(-1, 4, 4)
+
+    T_var = {side: frames(side) for side in spec.hands}   # then · ΔT
     poses = {side: T_var[side] @ off.delta for side, off in spec.hands.items()}
     grasps = {side: T_var[side] @ off.grasp for side, off in spec.hands.items()}
     cost = sum(scorer_batch(scorer, side, P) for side, P in poses.items())
