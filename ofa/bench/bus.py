@@ -18,6 +18,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from deploy.launcher import free_port, port_open
 from shared import codec
@@ -116,7 +117,8 @@ def _bench_through_router(pub: Bus, sub: Bus, frame, raw_bytes: bytes, repeats: 
     sub.queryable("bench/q", lambda req: {"ok": True})
     raw_q = sub.session.declare_queryable("bench/rawq", lambda q: q.reply(q.key_expr, b'{"ok":true}'))
     time.sleep(0.5)
-    raw_pub = pub.session.declare_publisher("bench/raw")
+    # blocking, like the codec publisher: a dropped multi-MB sample on a loaded machine is not a latency
+    raw_pub = pub.session.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
     codec_pub = pub.publisher("bench/codec", drop_when_congested=False)
 
     raw_t, built_t, codec_t, rawq_t, busq_t = [], [], [], [], []
