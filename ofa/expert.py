@@ -231,8 +231,9 @@ class Expert:
         current = {s: start_palms[s] for s in d.SIDES}
         for name, phase, paths, hand_goal in segments:
             n = len(next(iter(paths.values())))
-            seeds = arrival_q[:, np.r_[d.arm_slice("left"), d.arm_slice("right")]].reshape(-1, 2, 6) \
-                if name == "arrive" and arrival_q is not None else [None] * n
+            seeds = [None] * n   # (2, 6) rows per step where the arrival is the planner's
+            if name == "arrive" and arrival_q is not None:
+                seeds = np.stack([arrival_q[:, d.arm_slice(s)] for s in d.SIDES], axis=1)
             start = hands.copy()
             timing = prog.close_timing if name == "close" else np.array([[0.0, 1.0]] * 6)
             for k in range(n):
