@@ -35,7 +35,7 @@ def planner():
 # Seeds 0-4 of each task whose demonstrator works, and how many of them it must get right:
 # a little under what `ofa expert TASK --episodes 30` measured (docs/dataset.md), so a change
 # that breaks a grasp fails here.
-EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 3, "hold_scanner": 2, "take_mug": 4,
+EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 3, "hold_scanner": 3, "take_mug": 4,
                 "lift_tray": 3, "pinch_toy": 4}
 
 

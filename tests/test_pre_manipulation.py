@@ -61,7 +61,9 @@ def test_every_catalog_category_but_the_table_has_offsets_that_face_the_object()
                 R = offset.rotation
                 np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
                 assert np.linalg.det(R) == pytest.approx(1.0)
-                assert 0.02 <= offset.standoff <= 0.1, (category, spec.name)
+                # a hand clear of the object, within an arm's short reach of it (the scanner's
+                # 12 cm: its turned thumb stands 9.6 cm out of the palm)
+                assert 0.02 <= offset.standoff <= 0.15, (category, spec.name)
                 # The palm faces the object: the middle of every object of the category lies
                 # in front of the palm surface.
                 for obj in (o for o in catalog if o.category == category):
