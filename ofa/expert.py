@@ -58,6 +58,7 @@ OBJECT_POINTS = 4000             # surface points of the object model the arriva
 PLANNED_ARRIVAL_GOALS = 2        # arm configurations at T_m the planner is asked for a path to, at most
 PLANNED_ARRIVAL_TRIES = 2        # planner calls per configuration (its paths are random)
 MAX_PACED_FRAMES = 4 * FPS       # the slowest a move after the arrival is drawn out to
+SERVO_STRAY = 0.2                # rad the servo's IK may leave the demonstrator's arrival path by, unchecked
 
 # (side, q_start (24,), q_goal (6,): that arm's joints) → (K, 6) collision-free joint waypoints
 # ending at q_goal, or ValueError. ``ofa.rollout.planner_paths`` (in process) and
@@ -287,8 +288,9 @@ class Expert:
         solution for ``goals[side]``, bent through a random via point. Of the arm's IK solutions
         (from the start, the initial pose and a fixed set of other seeds), the nearest one whose
         path keeps the palm off the table and the arm and hand clear of the object
-        (``object_tree``: its surface points), and from which the poses in ``then[side]`` (what
-        the hand does next) stay in reach, is taken. With ``collision_free``, the arm follows the
+        (``object_tree``: its surface points), which the servo keeps to when sent its palm poses,
+        and from which the poses in ``then[side]`` (what the hand does next) stay in reach, is
+        taken. With ``collision_free``, the arm follows the
         planner's path to the nearest such solutions instead (the planner checks the table and
         the object; the palm may pass nearer the table than ARRIVAL_CLEARANCE). Also returns the
         (K, 24) configurations along the way (both arms; the servo is seeded with them where the
@@ -316,7 +318,8 @@ class Expert:
                         path = self._arm_path(q_start, q_goal, control, bend, arm, n)
                         poses = [kinematics.frame_pose(q, d.palm_frame(side)) for q in path]
                         if (min(T[2, 3] for T in poses) >= TABLE.top_z + ARRIVAL_CLEARANCE
-                                and _clear_of_object(side, path, object_tree)):
+                                and _clear_of_object(side, path, object_tree)
+                                and _servo_keeps_to(kinematics, side, q_start, path, poses, object_tree)):
                             found = poses
                             paths[side] = path
                             break
@@ -326,7 +329,8 @@ class Expert:
                     break
             if found is None:
                 raise ValueError(f"every path of the {side} arm brings the palm within "
-                                 f"{ARRIVAL_CLEARANCE * 100:.0f} cm of the table or the arm into the object")
+                                 f"{ARRIVAL_CLEARANCE * 100:.0f} cm of the table or the arm into the object, "
+                                 f"or leads the servo off it")
             palms[side] = found
         # each arm's path was stretched to its own speed limit: the earlier one waits at its goal
         n_max = max(len(poses) for poses in palms.values())
@@ -472,6 +476,22 @@ def _servo_path(kinematics, q_start: np.ndarray, sides, palms: dict[str, list]) 
             q, reached = result.q, reached and result.success
         out.append(q)
     return np.array(out), reached
+
+
+def _servo_keeps_to(kinematics, side: str, q_start: np.ndarray, path: np.ndarray, poses: list,
+                    object_tree: cKDTree | None) -> bool:
+    """Whether the arm the servo drives, sent only the palm poses of the joint path ``path``,
+    moves as safely as the path: on it (within SERVO_STRAY on every arm joint), or, where its IK
+    (seeded from its last solution) slides onto another branch, still reaching every pose, no
+    joint faster than its limit and the arm clear of the object. Off the path the arm sweeps
+    elsewhere than what was checked: on Loopy seed 12 the servo's elbow went 4.3 rad off it,
+    fell 28 cm behind and swept the forearm into the plush."""
+    arm = d.arm_slice(side)
+    configurations, reached = _servo_path(kinematics, q_start, [side], {side: poses})
+    if float(np.max(np.abs(configurations[:, arm] - path[:, arm]))) <= SERVO_STRAY:
+        return True
+    speed = np.max(np.abs(np.diff(np.vstack([q_start[None], configurations])[:, arm], axis=0)), axis=0) * FPS
+    return reached and bool(np.all(speed <= d.VELOCITY_LIMIT[arm])) and _clear_of_object(side, configurations, object_tree)
 
 
 def _paced(kinematics, q_start: np.ndarray, ends: dict, n: int) -> tuple[dict[str, list], np.ndarray]:

@@ -166,6 +166,33 @@ def test_an_arrival_that_sweeps_through_the_object_is_refused():
     assert _clear_of_object("right", path, None)
 
 
+def test_the_arrival_is_one_the_servo_keeps_to(world, planner):
+    """Loopy seed 12: the demonstrator's joint path swung the arm far round, and the servo,
+    given its palm poses and seeded from its last solution, slid onto another elbow branch
+    (4.3 rad off the path), fell 28 cm behind and swept the forearm into Loopy. An arrival is
+    taken only where the servo keeps to the path that was checked against the object."""
+    from ofa.expert import _clear_of_object, _servo_path
+    from ofa.rollout import planner_paths, planner_pre_manipulation
+    from shared.geometry import transform_from_pose
+    from shared.objects.scenes import make_scene
+
+    world.reset(make_scene("catch_loopy", "in", 12))
+    truth = world.object_poses()["loopy"]
+    T_object = transform_from_pose(truth["position"], truth["quaternion_xyzw"])
+    pm = planner_pre_manipulation(planner, world, "catch_loopy", T_object)
+    q_start, kinematics = world.joint_state()[0], RobotKinematics()
+    expert = Expert("catch_loopy", np.random.default_rng([12, 0xE4]))
+    steps, pm = expert.plan(T_object, q_start, kinematics, pm, planner_paths(planner, "loopy", T_object))
+    (side,) = pm.sides
+    arrival = [s for s in steps if s.segment == "arrive"]
+    assert all(s.arm_seeds is None for s in arrival)   # the demonstrator's own path, not the planner's
+    row = d.SIDES.index(side)
+    palms = [transform_from_pose(s.poses[row, :3], s.poses[row, 3:]) for s in arrival]
+    configurations, reached = _servo_path(kinematics, q_start, [side], {side: palms})
+    assert reached
+    assert _clear_of_object(side, configurations, expert._object_tree(T_object))
+
+
 def test_both_hands_hook_the_tray_and_lift_it_level(world, planner):
     # Seed 1: both arms reach their T_m along the demonstrator's own joint-space paths.
     heights, tilts = [], []
