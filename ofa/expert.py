@@ -79,7 +79,6 @@ class ExpertStep:
 class Program:
     closure: np.ndarray         # (6,) finger targets at the grasp (rad, Inspire order)
     close_timing: np.ndarray    # (6, 2) when each actuator closes: [start, end] fractions of the close
-    preshape: np.ndarray | None  # (6,) hand targets reached on the way down to T_m (None: stay open)
     squeeze: float              # m the palm presses past the grasp pose along its normal
     arrive_speed: float         # m/s of the palm on the way to T_m
     approach_s: float
@@ -110,8 +109,6 @@ def load_programs(path: Path = PROGRAMS_PATH) -> dict[str, Program]:
         if not np.all((0.0 <= merged["close_timing"]) & (merged["close_timing"] <= 1.0)
                       & (merged["close_timing"][:, :1] < merged["close_timing"][:, 1:])):
             raise ValueError(f"{path}: {category}: close_timing must be [start, end] with 0 <= start < end <= 1")
-        preshape = merged.get("preshape")
-        merged["preshape"] = None if preshape is None else np.array(preshape, dtype=np.float64)
         out[category] = Program(**{k: merged[k] for k in Program.__dataclass_fields__})
     return out
 
@@ -214,8 +211,9 @@ class Expert:
                 grasps = {s: pm.grasps[s] if planned else self._jittered_grasp(pm.grasps[s]) for s in pm.sides}
         # the moves after the arrival, as (from, to) palm poses per side and their frames
         moves = [
-            ("descend", 0, {s: (above[s], pm.poses[s]) for s in pm.sides}, descent_frames, prog.preshape),
-            ("approach", 1, {s: (pm.poses[s], grasps[s]) for s in pm.sides}, self._frames(prog.approach_s / speed), prog.preshape),
+            # the hand takes its pre-manipulation shape on the way down, and keeps it to the grasp
+            ("descend", 0, {s: (above[s], pm.poses[s]) for s in pm.sides}, descent_frames, pm.hand_shape),
+            ("approach", 1, {s: (pm.poses[s], grasps[s]) for s in pm.sides}, self._frames(prog.approach_s / speed), pm.hand_shape),
             ("close", 1, {s: (grasps[s], squeezed[s]) for s in pm.sides}, self._frames(prog.close_s / speed), closure),
             ("settle", 1, {s: (squeezed[s], squeezed[s]) for s in pm.sides}, self._frames(prog.settle_s), closure),
             ("lift", 1, {s: (squeezed[s], lifted[s]) for s in pm.sides}, self._frames(prog.lift_s / speed), closure),

@@ -249,6 +249,25 @@ def categories() -> list[str]:
 
 
 @functools.cache
+def hand_shape(category: str, path: Path = OFFSETS_PATH) -> np.ndarray | None:
+    """(6,) the finger positions at T_m where the category states a `hand_shape` (None: the
+    hand arrives open). Part of the pre-manipulation pose: the demonstrator takes it on the way
+    down, and the live policy takes it at T_m before its first step."""
+    data = json.loads(path.read_text())
+    shape = data["categories"].get(category, {}).get("hand_shape")
+    if shape is None:
+        return None
+    shape = np.asarray(shape, dtype=np.float64)
+    hand = d.hand_slice("right")
+    if (shape.shape != (6,) or not np.all(np.isfinite(shape))
+            or np.any(shape < d.POSITION_LOWER[hand]) or np.any(shape > d.POSITION_UPPER[hand])):
+        raise PreManipulationError(f"{path}: the hand shape of {category} must be 6 finger positions within "
+                                   "the hand's joint limits")
+    shape.setflags(write=False)
+    return shape
+
+
+@functools.cache
 def comfortable_margin(category: str, path: Path = OFFSETS_PATH) -> float:
     """Rad: where the category states one, a candidate whose grasp and lift pass nearer a joint
     limit or the wrist singularity than this yields to a later one that keeps it (0: the data's
@@ -384,6 +403,11 @@ class PreManipulation:
         """Whether the scorer found it within reach (cost below UNREACHABLE)."""
         return self.cost < UNREACHABLE
 
+    @property
+    def hand_shape(self) -> np.ndarray | None:
+        """(6,) each moving hand's finger positions at T_m (None: open); see :func:`hand_shape`."""
+        return hand_shape(self.category)
+
     def to_json(self) -> dict:
         from shared.geometry import pose_from_transform
 
@@ -395,7 +419,8 @@ class PreManipulation:
                 "poses": {s: pose(T) for s, T in self.poses.items()},
                 "grasps": {s: pose(T) for s, T in self.grasps.items()},
                 "variant": self.variant, "symmetry_angle": self.symmetry_angle,
-                "turn": self.turn, "cost": self.cost, "standoff": dict(self.standoff)}
+                "turn": self.turn, "cost": self.cost, "standoff": dict(self.standoff),
+                "hand_shape": None if self.hand_shape is None else self.hand_shape.tolist()}
 
 
     @classmethod

@@ -192,3 +192,17 @@ def test_a_category_may_lift_further_than_the_default(tmp_path):
     (tmp_path / "offsets.json").write_text(data)
     with pytest.raises(pm.PreManipulationError, match="lift of mug must be 3 finite numbers"):
         pm.manipulation_lift("mug", tmp_path / "offsets.json")
+
+
+def test_a_category_may_state_the_hand_shape_its_pre_manipulation_pose_has(tmp_path):
+    # the scanner's thumb turned across behind the grip; the cup's hand arrives open
+    scanner = pm.for_object("scanner", yaw_pose(0.5, -0.2, 0.75, 0.0), ["right"])[0]
+    assert scanner.hand_shape is not None and scanner.hand_shape[5] > 1.0 and np.all(scanner.hand_shape[:4] == 0.0)
+    assert scanner.to_json()["hand_shape"] == scanner.hand_shape.tolist()
+    cup = pm.for_object("cup", yaw_pose(0.5, -0.2, 0.75, 0.0), ["right"])[0]
+    assert cup.hand_shape is None and cup.to_json()["hand_shape"] is None
+    bad = pm.OFFSETS_PATH.read_text().replace('"hand_shape": [0.0, 0.0, 0.0, 0.0, 0.0, 1.2]',
+                                              '"hand_shape": [0.0, 0.0, 0.0, 0.0, 0.0, 9.0]')
+    (tmp_path / "offsets.json").write_text(bad)
+    with pytest.raises(pm.PreManipulationError, match="hand shape of handheld"):
+        pm.hand_shape("handheld", tmp_path / "offsets.json")

@@ -2,7 +2,9 @@
 
 - ``policy/run`` (JSON ``{"task", "object", "pre_manipulation": {"poses": {side: pose}}``,
   optional ``"max_duration_s"``, ``"selector"``) runs the closed loop of
-  :mod:`services.policy.runner` and replies with a summary; one run at a time.
+  :mod:`services.policy.runner` and replies with a summary; one run at a time. Where the
+  pre-manipulation names a ``"hand_shape"`` (6 finger positions, as the planner's candidates
+  do for some categories), a policy that starts from T_m first takes it there.
 - ``policy/abort`` stops a run (the robot holds);
 - ``policy/chunk`` publishes every predicted chunk (absolute palm + finger targets);
 - health reports the method and whether it starts from T_m or from the initial pose.
@@ -24,7 +26,7 @@ import numpy as np
 import rerun as rr
 
 from services.policy.inference import Policy
-from services.policy.runner import RunSettings, current_action, run_closed_loop
+from services.policy.runner import RunSettings, current_action, hand_shaping, run_closed_loop
 from shared import viz
 from shared.bus import Request
 from shared.config import load_config
@@ -117,6 +119,11 @@ class PolicyNode(Service):
                                max_duration_s=float(body.get("max_duration_s") or self.run_duration_s()))
         _, state = self.observer.latest()
         pre_manipulation = self._pre_manipulation(body, state)
+        shape = self._hand_shape(body)
+        if shape is not None and self.policy.start != "initial":
+            # its demonstrations began the manipulation with the hand in this shape at T_m
+            self._take_hand_shape(state, shape)
+            _, state = self.observer.latest()
         if self.lockstep:
             self._align_to_camera(state)
         sides = list(self.policy.observation_config.sides)
@@ -155,6 +162,20 @@ class PolicyNode(Service):
             self.bus.query(self.keys.robot_hold, {}, timeout=5.0)
         return {**result.to_json(), "method": self.policy.method, "duration_s": round(time.monotonic() - t_start, 3)}
 
+    def _take_hand_shape(self, state, shape: np.ndarray) -> None:
+        """Bring the policy's hands to their pre-manipulation shape, the palms held at T_m."""
+        dt = 1.0 / self.policy.fps
+        poses, hands = hand_shaping(state, self.policy.observation_config.sides, shape, self.policy.fps)
+        self.seq += 1
+        self.bus.put(self.keys.robot_servo, ServoTarget(self.seq, state.stamp, dt, "palm",
+                                                        list(self.policy.observation_config.sides), poses, hands))
+        if self.lockstep:
+            self.observer.wait_servo_done(self.seq)
+        else:
+            due = state.stamp + len(poses) * dt
+            self.observer.wait_for(lambda: self.observer.latest_state.stamp >= due - 1e-6,
+                                   f"robot time {due:.3f} s", timeout_s=10.0)
+
     def _align_to_camera(self, state) -> None:
         """Lockstep: hold still until the next camera tick, so that every step of the run
         observes a frame rendered at that very instant (as in the recorded demonstrations)."""
@@ -169,6 +190,22 @@ class PolicyNode(Service):
                           now[None, :, :7].copy(), now[None, :, 7:].copy())
         self.bus.put(self.keys.robot_servo, msg)
         self.observer.wait_servo_done(self.seq)
+
+    @staticmethod
+    def _hand_shape(body: dict) -> np.ndarray | None:
+        """(6,) the request's pre-manipulation hand shape (finger positions at T_m), or None."""
+        shape = (body.get("pre_manipulation") or {}).get("hand_shape")
+        if shape is None:
+            return None
+        try:
+            shape = np.asarray(shape, dtype=np.float64).reshape(6)
+        except (TypeError, ValueError) as exc:
+            raise RequestError(f"pre_manipulation hand_shape must be 6 finger positions: {exc}") from exc
+        hand = d.hand_slice("right")
+        if (not np.all(np.isfinite(shape)) or np.any(shape < d.POSITION_LOWER[hand])
+                or np.any(shape > d.POSITION_UPPER[hand])):
+            raise RequestError("pre_manipulation hand_shape must be finite and within the fingers' joint limits")
+        return shape
 
     def _pre_manipulation(self, body: dict, state) -> np.ndarray:
         """(2, 7) T_m per side from the request; sides it does not name keep their palm pose."""

@@ -52,6 +52,24 @@ def current_action(state) -> np.ndarray:
     return np.concatenate([np.asarray(state.palm_poses), hands], axis=1)
 
 
+HAND_SHAPING_SPEED = 0.5   # of the fingers' velocity limits (the demonstrator's hand takes its shape in a ~0.7 s descent)
+
+
+def hand_shaping(state, sides, hand_shape: np.ndarray, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Servo steps at ``fps`` that take the hands of ``sides`` from where they are to their
+    pre-manipulation shape ``hand_shape`` (6,), the palms held where they are: (K, 2, 7) palm
+    poses and (K, 2, 6) finger targets, K >= 1, every finger moving linearly at no more than
+    HAND_SHAPING_SPEED of its velocity limit."""
+    now = current_action(state)
+    goal = now.copy()
+    for side in sides:
+        goal[d.SIDES.index(side), 7:] = hand_shape
+    speed = np.stack([d.VELOCITY_LIMIT[d.hand_slice(s)] for s in d.SIDES]) * HAND_SHAPING_SPEED
+    k = max(1, int(np.ceil(float(np.max(np.abs(goal[:, 7:] - now[:, 7:]) / speed)) * fps)))
+    fingers = now[None, :, 7:] + (np.arange(1, k + 1) / k)[:, None, None] * (goal - now)[None, :, 7:]
+    return np.repeat(now[None, :, :7], k, axis=0), fingers
+
+
 def run_closed_loop(policy: Policy, pre_manipulation: np.ndarray, observe: Callable, send: Callable,
                     kinematics, settings: RunSettings, stop: threading.Event,
                     on_chunk: Callable | None = None, on_crop: Callable | None = None) -> RunResult:
