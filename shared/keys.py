@@ -58,7 +58,7 @@ TABLE: tuple[KeySpec, ...] = (
     KeySpec("perception_detection", "perception/detection", "pub", "JSON", "each locate/pose result as it is computed"),
     KeySpec("planner_pre_manipulation", "planner/pre_manipulation", "queryable", "JSON object pose + category", "candidate pre-manipulation poses"),
     KeySpec("planner_plan", "planner/plan", "queryable", "JSON goal", "binary joint_trajectory to the goal"),
-    KeySpec("policy_run", "policy/run", "queryable", "JSON task, object, pre-manipulation pose", "closed-loop manipulation; replies with a summary"),
+    KeySpec("policy_run", "policy/run", "queryable", "JSON task, object, pre-manipulation pose (palms, hand shape)", "closed-loop manipulation; replies with a summary"),
     KeySpec("policy_abort", "policy/abort", "queryable", "JSON {}", "stop the running closed loop; the robot holds"),
     KeySpec("policy_chunk", "policy/chunk", "pub", "binary action_chunk", "predicted action chunks"),
     KeySpec("health", "{service}/health", "queryable", "JSON", "name, version, state, uptime, last error"),
