@@ -257,13 +257,21 @@ def hand_shape(category: str, path: Path = OFFSETS_PATH) -> np.ndarray | None:
     shape = data["categories"].get(category, {}).get("hand_shape")
     if shape is None:
         return None
-    shape = np.asarray(shape, dtype=np.float64)
+    shape = checked_hand_shape(shape, f"{path}: the hand shape of {category}")
+    shape.setflags(write=False)
+    return shape
+
+
+def checked_hand_shape(values, what: str = "a hand shape") -> np.ndarray:
+    """(6,) finger positions, or PreManipulationError saying why ``values`` are not such."""
+    try:
+        shape = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        shape = np.full(0, np.nan)
     hand = d.hand_slice("right")
     if (shape.shape != (6,) or not np.all(np.isfinite(shape))
             or np.any(shape < d.POSITION_LOWER[hand]) or np.any(shape > d.POSITION_UPPER[hand])):
-        raise PreManipulationError(f"{path}: the hand shape of {category} must be 6 finger positions within "
-                                   "the hand's joint limits")
-    shape.setflags(write=False)
+        raise PreManipulationError(f"{what} must be 6 finger positions within the fingers' joint limits")
     return shape
 
 

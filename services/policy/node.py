@@ -34,6 +34,7 @@ from shared.errors import RequestError
 from shared.geometry import transform_from_pose
 from shared.messages import ActionChunk, ServoTarget
 from shared.observer import Observer
+from shared.pre_manipulation import PreManipulationError, checked_hand_shape
 from shared.robot import description as d
 from shared.robot.kinematics import RobotKinematics
 from shared.service import Service, main_for
@@ -170,7 +171,9 @@ class PolicyNode(Service):
         self.bus.put(self.keys.robot_servo, ServoTarget(self.seq, state.stamp, dt, "palm",
                                                         list(self.policy.observation_config.sides), poses, hands))
         if self.lockstep:
-            self.observer.wait_servo_done(self.seq)
+            if self.observer.wait_servo_done(self.seq).mode in ("holding", "estop"):
+                reason = self.bus.query(self.keys.health("robot"), timeout=5.0).get("last_error")
+                raise RequestError(f"the robot refused the pre-manipulation hand shape: {reason}", code="robot_refused")
         else:
             due = state.stamp + len(poses) * dt
             self.observer.wait_for(lambda: self.observer.latest_state.stamp >= due - 1e-6,
@@ -198,14 +201,9 @@ class PolicyNode(Service):
         if shape is None:
             return None
         try:
-            shape = np.asarray(shape, dtype=np.float64).reshape(6)
-        except (TypeError, ValueError) as exc:
-            raise RequestError(f"pre_manipulation hand_shape must be 6 finger positions: {exc}") from exc
-        hand = d.hand_slice("right")
-        if (not np.all(np.isfinite(shape)) or np.any(shape < d.POSITION_LOWER[hand])
-                or np.any(shape > d.POSITION_UPPER[hand])):
-            raise RequestError("pre_manipulation hand_shape must be finite and within the fingers' joint limits")
-        return shape
+            return checked_hand_shape(shape, "pre_manipulation hand_shape")
+        except PreManipulationError as exc:
+            raise RequestError(str(exc)) from exc
 
     def _pre_manipulation(self, body: dict, state) -> np.ndarray:
         """(2, 7) T_m per side from the request; sides it does not name keep their palm pose."""
