@@ -454,7 +454,7 @@ def _stretched(q_start: np.ndarray, arm: slice, n: int, arm_path: Callable[[np.n
     while True:
         path = np.repeat(q_start[None], n, axis=0)
         path[:, arm] = arm_path(_min_jerk(n + 1)[1:])
-        speed = np.max(np.abs(np.diff(np.vstack([q_start[None], path])[:, arm], axis=0)), axis=0) * FPS
+        speed = _joint_speeds(q_start, path, arm)
         ratio = float(np.max(speed / (JOINT_SPEED * d.VELOCITY_LIMIT[arm])))
         if ratio <= 1.0:
             return path
@@ -476,6 +476,11 @@ def _servo_path(kinematics, q_start: np.ndarray, sides, palms: dict[str, list]) 
     return np.array(out), reached
 
 
+def _joint_speeds(q_start: np.ndarray, path: np.ndarray, joints) -> np.ndarray:
+    """Rad/s: the fastest each of ``joints`` turns between frames of ``path`` (from ``q_start``) at FPS."""
+    return np.max(np.abs(np.diff(np.vstack([q_start[None], path])[:, joints], axis=0)), axis=0) * FPS
+
+
 def _servo_keeps_to(kinematics, side: str, q_start: np.ndarray, path: np.ndarray, poses: list,
                     object_tree: cKDTree | None) -> bool:
     """Whether the arm the servo drives, sent only the palm poses of the joint path ``path``,
@@ -488,7 +493,7 @@ def _servo_keeps_to(kinematics, side: str, q_start: np.ndarray, path: np.ndarray
     configurations, reached = _servo_path(kinematics, q_start, [side], {side: poses})
     if float(np.max(np.abs(configurations[:, arm] - path[:, arm]))) <= SERVO_STRAY:
         return True
-    speed = np.max(np.abs(np.diff(np.vstack([q_start[None], configurations])[:, arm], axis=0)), axis=0) * FPS
+    speed = _joint_speeds(q_start, configurations, arm)
     return reached and bool(np.all(speed <= d.VELOCITY_LIMIT[arm])) and _clear_of_object(side, configurations, object_tree)
 
 
@@ -502,7 +507,7 @@ def _paced(kinematics, q_start: np.ndarray, ends: dict, n: int) -> tuple[dict[st
     while True:
         paths = {s: _pose_path(T_a, T_b, n) for s, (T_a, T_b) in ends.items()}
         q, _ = _servo_path(kinematics, q_start, sides, paths)
-        speed = np.max(np.abs(np.diff(np.vstack([q_start[None], q])[:, arms], axis=0)), axis=0) * FPS
+        speed = _joint_speeds(q_start, q, arms)
         ratio = float(np.max(speed / (JOINT_SPEED * d.VELOCITY_LIMIT[arms])))
         if ratio <= 1.0 or n >= MAX_PACED_FRAMES:
             return paths, q[-1]
