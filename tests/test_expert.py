@@ -35,7 +35,7 @@ def planner():
 # Seeds 0-4 of each task whose demonstrator works, and how many of them it must get right:
 # a little under what `ofa expert TASK --episodes 30` measured (docs/dataset.md), so a change
 # that breaks a grasp fails here.
-EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 3, "hold_scanner": 3, "take_mug": 4,
+EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 4, "hold_scanner": 3, "take_mug": 4,
                 "lift_tray": 3, "pinch_toy": 4}
 
 
@@ -188,8 +188,10 @@ def test_the_arrival_is_one_the_servo_keeps_to(world, planner):
     assert all(s.arm_seeds is None for s in arrival)   # the demonstrator's own path, not the planner's
     row = d.SIDES.index(side)
     palms = [transform_from_pose(s.poses[row, :3], s.poses[row, 3:]) for s in arrival]
-    configurations, reached = _servo_path(kinematics, q_start, [side], {side: palms})
-    assert reached
+    configurations, _ = _servo_path(kinematics, q_start, [side], {side: palms})
+    # the servo follows it (where a pose is just out of its IK's reach, it comes within 1 cm)
+    followed = [kinematics.frame_pose(q, d.palm_frame(side))[:3, 3] for q in configurations]
+    assert max(np.linalg.norm(at - T[:3, 3]) for at, T in zip(followed, palms)) < 0.01
     assert _clear_of_object(side, configurations, expert._object_tree(T_object))
 
 

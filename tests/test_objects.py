@@ -192,6 +192,10 @@ def test_catalog_validation(tmp_path):
     (tmp_path / "catalog.json").write_text(text)
     with pytest.raises(ValueError, match="alias 'cup' names both"):
         load_catalog(tmp_path / "catalog.json", check_files=False)
+    text = CATALOG_PATH.read_text().replace('"compliance": {"stiffness": ', '"compliance": {"stiffness": -')
+    (tmp_path / "catalog.json").write_text(text)
+    with pytest.raises(ValueError, match="'loopy': compliance needs a positive stiffness"):
+        load_catalog(tmp_path / "catalog.json", check_files=False)
 
 
 def test_sample_points_are_on_the_surface_and_reproducible():
@@ -236,6 +240,36 @@ def test_mug_handle_has_a_hole(client):
     assert outside[3][0] == pytest.approx(0.0825, abs=5e-4)  # the bar's outer face
     through = p.rayTest((0.066, 0, 0.05), (0, 0, 0.05), physicsClientId=client)[0]
     assert through[3][0] == pytest.approx(0.041, abs=5e-4)  # the wall, seen through the hole
+
+
+def _pressed_in(client, name: str, force: float) -> float:
+    """How deep (m) a fingertip-sized sphere pushed with `force` (N) sinks into the object's side."""
+    body = _load(client, name)
+    surface_y = p.rayTest((0, 0.3, 0.06), (0, 0, 0.06), physicsClientId=client)[0][3][1]
+    tip = p.createMultiBody(0.02, p.createCollisionShape(p.GEOM_SPHERE, radius=0.008, physicsClientId=client),
+                            basePosition=(0, surface_y + 0.0085, 0.06), physicsClientId=client)
+    p.setGravity(0, 0, 0, physicsClientId=client)
+    for _ in range(240):
+        p.applyExternalForce(tip, -1, (0, -force, 0), p.getBasePositionAndOrientation(tip, physicsClientId=client)[0],
+                             p.WORLD_FRAME, physicsClientId=client)
+        p.stepSimulation(physicsClientId=client)
+        # along y only, as a finger closes: on the curved side it would slide off
+        y, vy = p.getBasePositionAndOrientation(tip, physicsClientId=client)[0][1], p.getBaseVelocity(tip, physicsClientId=client)[0][1]
+        p.resetBasePositionAndOrientation(tip, (0, y, 0.06), (0, 0, 0, 1), physicsClientId=client)
+        p.resetBaseVelocity(tip, (0, vy, 0), (0, 0, 0), physicsClientId=client)
+    return -min(c[8] for c in p.getContactPoints(tip, body, physicsClientId=client))
+
+
+def test_the_plush_gives_under_a_fingertip_where_rigid_objects_do_not(client):
+    """A plush toy's contact is soft (its catalog compliance, written to its URDF): a fingertip
+    pressing with the RH56's 4 N sinks into its fleece by about force / stiffness, and not into
+    the cup."""
+    loopy = CATALOG["loopy"]
+    assert loopy.compliance is not None and CATALOG["cup"].compliance is None
+    sink = _pressed_in(client, "loopy", 4.0)
+    assert sink == pytest.approx(4.0 / loopy.compliance.stiffness, rel=0.2)
+    p.resetSimulation(physicsClientId=client)
+    assert _pressed_in(client, "cup", 4.0) < 0.001
 
 
 def test_tray_handle_lip_overhangs(client):

@@ -92,6 +92,15 @@ class Friction:
 
 
 @dataclass(frozen=True)
+class Compliance:
+    """A soft body's contact, written to the URDF: PyBullet then lets the contact sink in
+    (spring `stiffness`, N/m; `damping`, N s/m) instead of holding it rigid."""
+
+    stiffness: float
+    damping: float
+
+
+@dataclass(frozen=True)
 class CatalogObject:
     name: str
     role: str                      # "task" | "distractor" | "fixture"
@@ -106,6 +115,7 @@ class CatalogObject:
     mass: float                    # kg
     rgba: tuple[float, float, float, float]
     friction: Friction
+    compliance: Compliance | None  # None: rigid
     diameter: float                # m, largest distance between two model points
     extents: tuple[float, float, float]  # m, bounding box of the model in its frame
 
@@ -196,6 +206,7 @@ def _object_from_json(data: dict, defaults: dict, root: Path, check_files: bool)
         symmetry=Symmetry.from_json(data["symmetry"]), mass=float(data["mass"]),
         rgba=tuple(data["rgba"]),
         friction=Friction(**{**defaults["friction"], **data.get("friction", {})}),
+        compliance=Compliance(**data["compliance"]) if "compliance" in data else None,
         diameter=float(data["diameter"]), extents=tuple(data["extents"]))
     problems = []
     if obj.role not in ROLES:
@@ -204,6 +215,8 @@ def _object_from_json(data: dict, defaults: dict, root: Path, check_files: bool)
         problems.append("category is empty")
     if not obj.mass > 0:
         problems.append("mass must be positive")
+    if obj.compliance is not None and not (obj.compliance.stiffness > 0 and obj.compliance.damping > 0):
+        problems.append("compliance needs a positive stiffness and damping")
     if len(obj.rgba) != 4 or not all(0.0 <= c <= 1.0 for c in obj.rgba):
         problems.append("rgba needs four values in [0, 1]")
     if not math.isclose(float(np.linalg.norm(obj.front)), 1.0, abs_tol=1e-9):

@@ -330,6 +330,8 @@ def urdf_text(obj: CatalogObject, model: Model, urdf_path: Path) -> str:
     mesh = Path(os.path.relpath(obj.mesh_path, urdf_path.parent))
     collision = Path(os.path.relpath(obj.collision_path, urdf_path.parent))
     f = obj.friction
+    soft = "" if obj.compliance is None else (f'\n      <stiffness value="{_num(obj.compliance.stiffness)}"/>'
+                                              f'\n      <damping value="{_num(obj.compliance.damping)}"/>')
     return f"""<?xml version="1.0"?>
 <!-- {HEADER} Link frame = mesh frame; the inertial frame is at the centre of mass. -->
 <robot name="{obj.name}">
@@ -337,7 +339,7 @@ def urdf_text(obj: CatalogObject, model: Model, urdf_path: Path) -> str:
     <contact>
       <lateral_friction value="{_num(f.lateral)}"/>
       <rolling_friction value="{_num(f.rolling)}"/>
-      <spinning_friction value="{_num(f.spinning)}"/>
+      <spinning_friction value="{_num(f.spinning)}"/>{soft}
     </contact>
     <inertial>
       <origin xyz="{_nums(com)}" rpy="{_nums(rpy)}"/>

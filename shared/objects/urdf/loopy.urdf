@@ -6,6 +6,8 @@
       <lateral_friction value="1.5"/>
       <rolling_friction value="0.0001"/>
       <spinning_friction value="0.001"/>
+      <stiffness value="300"/>
+      <damping value="10"/>
     </contact>
     <inertial>
       <origin xyz="0.006451323 5.7e-08 0.095188959" rpy="0 0.087813187 0"/>
