@@ -254,7 +254,8 @@ def _pressed_in(client, name: str, force: float) -> float:
                              p.WORLD_FRAME, physicsClientId=client)
         p.stepSimulation(physicsClientId=client)
         # along y only, as a finger closes: on the curved side it would slide off
-        y, vy = p.getBasePositionAndOrientation(tip, physicsClientId=client)[0][1], p.getBaseVelocity(tip, physicsClientId=client)[0][1]
+        y = p.getBasePositionAndOrientation(tip, physicsClientId=client)[0][1]
+        vy = p.getBaseVelocity(tip, physicsClientId=client)[0][1]
         p.resetBasePositionAndOrientation(tip, (0, y, 0.06), (0, 0, 0, 1), physicsClientId=client)
         p.resetBaseVelocity(tip, (0, vy, 0), (0, 0, 0), physicsClientId=client)
     return -min(c[8] for c in p.getContactPoints(tip, body, physicsClientId=client))
