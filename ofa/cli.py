@@ -272,8 +272,14 @@ def cmd_expert(args) -> int:
 
     from ofa.expert import load_programs
     from ofa.rollout import expert_trials
+    from shared.objects.scenes import task_spec
 
     programs = load_programs(Path(args.programs)) if args.programs else None
+    try:
+        task_spec(args.task)
+    except ValueError as exc:
+        print(f"ofa expert: {exc}", file=sys.stderr, flush=True)
+        return EXIT_USAGE
     bar = tqdm(total=args.episodes, desc=f"expert {args.task}", unit="ep", disable=None)
 
     def line(r):

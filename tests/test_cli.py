@@ -88,3 +88,10 @@ def test_bench_bus_runs_and_reports_zero_copy():
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert result["decode_zero_copy"] is True and result["frame_ratio"] > 0
+
+
+def test_expert_with_an_unknown_task_is_one_clear_error():
+    out = ofa("expert", "grasp_mug", "--episodes", "3")
+    assert out.returncode == 2
+    assert "unknown task 'grasp_mug'" in out.stderr and "take_mug" in out.stderr
+    assert "seed" not in out.stdout + out.stderr   # no episode was started
