@@ -10,7 +10,7 @@ import pytest
 
 from shared.errors import RemoteError
 from shared.geometry import pose_from_transform
-from shared.messages import CameraFrame, JointTrajectory, RobotState, ServoTarget
+from shared.messages import CameraFrame, JointState, JointTrajectory, RobotState, ServoTarget
 from shared.robot import description as d
 from shared.robot.kinematics import robot_kinematics
 from tests.conftest import PYTHON, service_env
@@ -134,6 +134,29 @@ def test_servo_rejects_nan_and_out_of_workspace_and_holds(runtime, bus):
     bus.put(bus.keys.robot_servo, under_table)
     assert wait_for(lambda: "workspace" in (bus.query(bus.keys.health("robot"))["last_error"] or ""))
     assert bus.query(bus.keys.health("robot"))["mode"] == "holding"
+
+
+def test_a_late_joint_state_does_not_roll_the_lockstep_robots_time_back(runtime, bus):
+    """The sim publishes joint states on its way through a step; on a loaded machine one can
+    reach the robot after the step's reply. The robot's state (what a lockstep policy observes
+    at, to the tick) must stay the reply's: a late one put it 4 ticks back, at an instant no
+    camera frame was rendered, and the policy waited for that frame until it timed out."""
+    states = []
+    bus.subscribe(bus.keys.robot_state, lambda s, k: states.append(s), decode=RobotState, keep_last=64)
+    bus.query(bus.keys.robot_execute, arm_trajectory(d.initial_configuration(), "right", np.zeros(6), duration=0.2, n=5), timeout=30)
+    now = bus.query(bus.keys.sim_step, {"steps": 0})
+    assert now.tick > 4
+    late = JointState(now.stamp - 4 / 240, now.tick - 4, now.position, now.velocity)
+    for _ in range(3):
+        bus.put(bus.keys.sim_joint_state, late)
+    time.sleep(0.5)
+    bus.query(bus.keys.robot_hold, {})
+    assert wait_for(lambda: states and states[-1].mode == "holding", timeout=10)
+    assert states[-1].tick == now.tick and states[-1].stamp == pytest.approx(now.stamp, abs=1e-9)
+    start = states[-1]
+    bus.put(bus.keys.robot_servo, servo_from_current(start, [np.array([0.0, 0.0, -0.004])], seq=11))
+    assert wait_for(lambda: states[-1].servo_done == 11, timeout=60)
+    assert states[-1].tick == now.tick + round(240 / 15)   # one servo step of 1/15 s past the hold
 
 
 def test_estop_refuses_motion_until_reset(runtime, bus):

@@ -31,6 +31,9 @@ class Driver(Protocol):
     def latest(self) -> JointState | None:
         """The newest measured state (realtime), or the state after the last step (lockstep)."""
 
+    def sync(self) -> JointState:
+        """The state now, asked of the hardware where it can be (after a sim reset, say)."""
+
     def send(self, q_target: np.ndarray) -> None:
         """Realtime: command targets now (the hardware runs by itself)."""
 
@@ -50,7 +53,11 @@ class SimDriver:
         self.lockstep = info["mode"] == "lockstep"
         self.physics_hz = float(info["physics_hz"])
         self._command = bus.publisher(bus.keys.sim_joint_command, drop_when_congested=False)
-        bus.subscribe(bus.keys.sim_joint_state, self._on_state, decode=JointState, keep_last=1)
+        if not self.lockstep:
+            # In lockstep the step replies are the only truth: the states the sim publishes on
+            # its way through a step reach a subscriber in no set order, and a late one would
+            # roll the robot's time back to an instant inside the step.
+            bus.subscribe(bus.keys.sim_joint_state, self._on_state, decode=JointState, keep_last=1)
 
     def _scene_info(self, timeout_s: float = 30.0) -> dict:
         deadline = time.monotonic() + timeout_s
@@ -77,6 +84,11 @@ class SimDriver:
 
     def latest(self) -> JointState | None:
         return self._latest
+
+    def sync(self) -> JointState:
+        """Lockstep: a zero-tick step, whose reply is the sim's state now (also after a reset,
+        which rewinds time). Realtime: the newest state the sim published."""
+        return self.step(None, 0) if self.lockstep else self._latest
 
     def send(self, q_target: np.ndarray) -> None:
         self._command.put(JointTargets(time.monotonic(), 0, np.asarray(q_target, dtype=np.float64)))

@@ -134,9 +134,10 @@ class RobotNode(Service):
     # ------------------------------------------------------------------ handlers
     def on_execute(self, req: Request) -> dict:
         traj: JointTrajectory = req.value
+        now = self.driver.sync()
         with self.state_lock:
             try:
-                ex = self.controller.execute(traj, self.driver.latest().stamp)
+                ex = self.controller.execute(traj, now.stamp)
             except SafetyError as exc:
                 self.record_error(exc.message)
                 raise
@@ -180,7 +181,7 @@ class RobotNode(Service):
                 time.sleep(self.control_dt)
 
     def on_servo(self, msg: ServoTarget, _key: str) -> None:
-        state = self.driver.latest()
+        state = self.driver.sync()
         with self.state_lock:
             try:
                 self.controller.start_servo(msg, state.stamp)
@@ -207,8 +208,8 @@ class RobotNode(Service):
 
     def on_hold(self, _req: Request) -> dict:
         """Hold where the robot is now (also how a client re-syncs the robot after a sim reset)."""
+        state = self.driver.sync()
         with self.state_lock:
-            state = self.driver.latest()
             self.controller.hold(state.position, "hold requested")
             mode = self.controller.mode
         self.publish_state(state)
