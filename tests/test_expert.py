@@ -36,7 +36,7 @@ def planner():
 # a little under what `ofa expert TASK --episodes 30` measured (docs/dataset.md), so a change
 # that breaks a grasp fails here.
 EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 4, "hold_scanner": 3, "take_mug": 4,
-                "lift_tray": 3, "pinch_toy": 4}
+                "lift_tray": 4, "pinch_toy": 4}
 
 
 @pytest.mark.parametrize("task", sorted(EXPERT_FLOOR))
@@ -208,6 +208,14 @@ def test_both_hands_hook_the_tray_and_lift_it_level(world, planner):
     assert result["sides"] == ["left", "right"] and result["pre_manipulation"] == "hook"
     assert result["success"], result["status"]
     assert max(heights) - heights[0] > 0.05 and max(tilts) < 10.0
+
+
+def test_the_tray_stays_on_the_fingertips_through_the_lift(world, planner):
+    # Seed 2: lifted in 2 s, one end of the tray slid off its hand's fingertips 5.2 cm up and
+    # the tray fell; a person lifts a tray held on four fingertips slowly, and so does the expert.
+    result = run_expert_episode(world, "lift_tray", 2, planner=planner)
+    assert result["success"], result["status"]
+    assert result["status"]["height"] >= 0.05 and result["status"]["tilt_deg"] < 10.0
 
 
 def test_where_no_joint_space_arrival_is_clear_the_planners_path_is_taken(world, planner):
