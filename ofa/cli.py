@@ -276,7 +276,7 @@ def cmd_expert(args) -> int:
 
     programs = load_programs(Path(args.programs)) if args.programs else None
     try:
-        task_spec(args.task)
+        task_spec(args.task)  # an unknown task is one clear error, not a failure per seed
     except ValueError as exc:
         print(f"ofa expert: {exc}", file=sys.stderr, flush=True)
         return EXIT_USAGE

@@ -116,7 +116,6 @@ def expert_trials(task: str, episodes: int, seed: int = 0, split: str = "in", pr
     start counts as a failure with its reason, never as skipped."""
     from services.planner.core import Planner
 
-    task_spec(task)  # an unknown task is one clear error, not a failure per seed
     world, planner, out = SimWorld(), Planner(), []
     try:
         for s in range(seed, seed + episodes):

@@ -144,9 +144,10 @@ def test_a_late_joint_state_does_not_roll_the_lockstep_robots_time_back(runtime,
     states = []
     bus.subscribe(bus.keys.robot_state, lambda s, k: states.append(s), decode=RobotState, keep_last=64)
     bus.query(bus.keys.robot_execute, arm_trajectory(d.initial_configuration(), "right", np.zeros(6), duration=0.2, n=5), timeout=30)
+    scene = bus.query(bus.keys.sim_scene)
     now = bus.query(bus.keys.sim_step, {"steps": 0})
     assert now.tick > 4
-    late = JointState(now.stamp - 4 / 240, now.tick - 4, now.position, now.velocity)
+    late = JointState(now.stamp - 4 / scene["physics_hz"], now.tick - 4, now.position, now.velocity)
     for _ in range(3):
         bus.put(bus.keys.sim_joint_state, late)
     time.sleep(0.5)
@@ -156,7 +157,7 @@ def test_a_late_joint_state_does_not_roll_the_lockstep_robots_time_back(runtime,
     start = states[-1]
     bus.put(bus.keys.robot_servo, servo_from_current(start, [np.array([0.0, 0.0, -0.004])], seq=11))
     assert wait_for(lambda: states[-1].servo_done == 11, timeout=60)
-    assert states[-1].tick == now.tick + round(240 / 15)   # one servo step of 1/15 s past the hold
+    assert states[-1].tick == now.tick + round(scene["physics_hz"] / 15)   # one servo step of 1/15 s past the hold
 
 
 def test_estop_refuses_motion_until_reset(runtime, bus):
