@@ -59,7 +59,7 @@ def reset(bus, seed: int, task: str = "grasp_cup"):
 def test_grasp_the_cup_from_a_plain_zenoh_query(runtime):
     reset(runtime.bus, 1000)
     result = plain_zenoh_task(runtime.options.zenoh_endpoint, {"instruction": "grasp the cup"})
-    assert result["ok_reply"] and result["ok"], result
+    assert result["ok_reply"] and result["ok"], repr(result)
     assert [s["name"] for s in result["stages"]] == ["LOCATE", "POSE", "PRE_MANIPULATION", "PLAN", "MOVE",
                                                       "MANIPULATE", "VERIFY"]
     assert result["task"] == "grasp_cup" and result["object"] == "cup"

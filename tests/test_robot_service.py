@@ -8,9 +8,11 @@ import time
 import numpy as np
 import pytest
 
+from services.policy.node import align_to_camera
 from shared.errors import RemoteError
 from shared.geometry import pose_from_transform
 from shared.messages import CameraFrame, JointState, JointTrajectory, RobotState, ServoTarget
+from shared.observer import Observer
 from shared.robot import description as d
 from shared.robot.kinematics import robot_kinematics
 from tests.conftest import PYTHON, service_env
@@ -158,6 +160,23 @@ def test_a_late_joint_state_does_not_roll_the_lockstep_robots_time_back(runtime,
     bus.put(bus.keys.robot_servo, servo_from_current(start, [np.array([0.0, 0.0, -0.004])], seq=11))
     assert wait_for(lambda: states[-1].servo_done == 11, timeout=60)
     assert states[-1].tick == now.tick + round(scene["physics_hz"] / 15)   # one servo step of 1/15 s past the hold
+
+
+def test_a_policy_run_aligns_to_the_camera_from_a_state_a_few_ticks_old(runtime, bus):
+    """The last states of a move can reach the policy after the supervisor's run request: a
+    hold to the next camera tick computed from such a state landed 4 ticks off it, and the
+    policy's first observation waited for a frame that was never rendered."""
+    observer = Observer(bus)
+    bus.query(bus.keys.robot_execute, arm_trajectory(d.initial_configuration(), "right", np.zeros(6), duration=0.2, n=5), timeout=30)
+    scene = bus.query(bus.keys.sim_scene)
+    now = bus.query(bus.keys.sim_step, {"steps": 0})
+    assert wait_for(lambda: observer.latest_state is not None and observer.latest_state.tick == now.tick, timeout=10)
+    stale = next(s for s in observer.states.values() if s.tick == now.tick - 4)
+    seqs = iter(range(100, 110))
+    aligned = align_to_camera(bus, observer, stale, lambda: next(seqs), scene["physics_hz"], scene["camera_hz"])
+    assert aligned.tick % round(scene["physics_hz"] / scene["camera_hz"]) == 0 and aligned.tick > now.tick
+    frame, state = observer.at(aligned.stamp, timeout_s=10)
+    assert frame.stamp == pytest.approx(aligned.stamp, abs=1e-9) and state.mode == "idle"
 
 
 def test_estop_refuses_motion_until_reset(runtime, bus):

@@ -28,11 +28,11 @@ import rerun as rr
 from services.policy.inference import Policy
 from services.policy.runner import RunSettings, current_action, hand_shaping, run_closed_loop
 from shared import viz
-from shared.bus import Request
+from shared.bus import Bus, Request
 from shared.config import load_config
 from shared.errors import RequestError
 from shared.geometry import transform_from_pose
-from shared.messages import ActionChunk, ServoTarget
+from shared.messages import ActionChunk, RobotState, ServoTarget
 from shared.observer import Observer
 from shared.pre_manipulation import PreManipulationError, checked_hand_shape
 from shared.robot import description as d
@@ -43,6 +43,36 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "grasp_cu
 
 
 MIN_RUN_S = 8.0
+ALIGN_TRIES = 3
+
+
+def align_to_camera(bus: Bus, observer: Observer, state: RobotState, next_seq, physics_hz: float,
+                    camera_hz: float) -> RobotState:
+    """Lockstep: hold still until a camera tick, so that every step of the run observes a
+    frame rendered at that very instant (as in the recorded demonstrations); returns the
+    robot's state there.
+
+    ``state`` (the newest the observer holds) can be a few ticks old: the last states of the
+    move before the run may still be on their way to this subscriber when the run's request
+    arrives, and a hold computed from it lands off the camera's ticks. Only the state the
+    robot reports after a hold of ours is surely now, so hold at least once, then check."""
+    period = round(physics_hz / camera_hz)
+    known_now = False
+    for _ in range(ALIGN_TRIES):
+        wait_ticks = (-state.tick) % period
+        if wait_ticks == 0 and known_now:
+            return state
+        seq = next_seq()
+        now = current_action(state)
+        bus.put(bus.keys.robot_servo, ServoTarget(seq, state.stamp, (wait_ticks or period) / physics_hz, "palm",
+                                                  list(d.SIDES), now[None, :, :7].copy(), now[None, :, 7:].copy()))
+        state = observer.wait_servo_done(seq)
+        if state.mode in ("holding", "estop"):
+            reason = bus.query(bus.keys.health("robot"), timeout=5.0).get("last_error")
+            raise RequestError(f"the robot refused to hold still for the camera: {reason}", code="robot_refused")
+        known_now = True
+    raise RequestError(f"the robot's clock (tick {state.tick}) does not land on the camera's (every {period} ticks)",
+                       code="camera_misaligned")
 
 
 @dataclass
@@ -179,20 +209,13 @@ class PolicyNode(Service):
             self.observer.wait_for(lambda: self.observer.latest_state.stamp >= due - 1e-6,
                                    f"robot time {due:.3f} s", timeout_s=10.0)
 
-    def _align_to_camera(self, state) -> None:
-        """Lockstep: hold still until the next camera tick, so that every step of the run
-        observes a frame rendered at that very instant (as in the recorded demonstrations)."""
+    def _align_to_camera(self, state: RobotState) -> None:
         scene = self.bus.query(self.keys.sim_scene, timeout=5.0)
-        period = round(scene["physics_hz"] / scene["camera_hz"])
-        wait_ticks = (-state.tick) % period
-        if wait_ticks == 0:
-            return
+        align_to_camera(self.bus, self.observer, state, self._next_seq, scene["physics_hz"], scene["camera_hz"])
+
+    def _next_seq(self) -> int:
         self.seq += 1
-        now = current_action(state)
-        msg = ServoTarget(self.seq, state.stamp, wait_ticks / scene["physics_hz"], "palm", list(d.SIDES),
-                          now[None, :, :7].copy(), now[None, :, 7:].copy())
-        self.bus.put(self.keys.robot_servo, msg)
-        self.observer.wait_servo_done(self.seq)
+        return self.seq
 
     @staticmethod
     def _hand_shape(body: dict) -> np.ndarray | None:
