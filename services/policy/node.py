@@ -46,6 +46,16 @@ MIN_RUN_S = 8.0
 ALIGN_TRIES = 3
 
 
+def wait_executed(bus: Bus, observer: Observer, seq: int, what: str) -> RobotState:
+    """Lockstep: the robot's state once it has answered servo ``seq``; a refusal (it holds
+    instead) is an error that says why."""
+    state = observer.wait_servo_done(seq)
+    if state.mode in ("holding", "estop"):
+        reason = bus.query(bus.keys.health("robot"), timeout=5.0).get("last_error")
+        raise RequestError(f"the robot refused {what}: {reason}", code="robot_refused")
+    return state
+
+
 def align_to_camera(bus: Bus, observer: Observer, state: RobotState, next_seq, physics_hz: float,
                     camera_hz: float) -> RobotState:
     """Lockstep: hold still until a camera tick, so that every step of the run observes a
@@ -66,10 +76,7 @@ def align_to_camera(bus: Bus, observer: Observer, state: RobotState, next_seq, p
         now = current_action(state)
         bus.put(bus.keys.robot_servo, ServoTarget(seq, state.stamp, (wait_ticks or period) / physics_hz, "palm",
                                                   list(d.SIDES), now[None, :, :7].copy(), now[None, :, 7:].copy()))
-        state = observer.wait_servo_done(seq)
-        if state.mode in ("holding", "estop"):
-            reason = bus.query(bus.keys.health("robot"), timeout=5.0).get("last_error")
-            raise RequestError(f"the robot refused to hold still for the camera: {reason}", code="robot_refused")
+        state = wait_executed(bus, observer, seq, "to hold still for the camera")
         known_now = True
     raise RequestError(f"the robot's clock (tick {state.tick}) does not land on the camera's (every {period} ticks)",
                        code="camera_misaligned")
@@ -172,10 +179,7 @@ class PolicyNode(Service):
                               action[None, :, :7].copy(), action[None, :, 7:].copy())
             self.bus.put(self.keys.robot_servo, msg)
             if self.lockstep:
-                after = self.observer.wait_servo_done(self.seq)
-                if after.mode in ("holding", "estop"):
-                    reason = self.bus.query(self.keys.health("robot"), timeout=5.0).get("last_error")
-                    raise RequestError(f"the robot refused step {step} of the policy: {reason}", code="robot_refused")
+                wait_executed(self.bus, self.observer, self.seq, f"step {step} of the policy")
             else:  # pace on the sim's clock, not the wall's: a sim slower than real time stays in step
                 due = msg.stamp + dt
                 self.observer.wait_for(lambda: self.observer.latest_state.stamp >= due - 1e-6,
@@ -201,9 +205,7 @@ class PolicyNode(Service):
         self.bus.put(self.keys.robot_servo, ServoTarget(self.seq, state.stamp, dt, "palm",
                                                         list(self.policy.observation_config.sides), poses, hands))
         if self.lockstep:
-            if self.observer.wait_servo_done(self.seq).mode in ("holding", "estop"):
-                reason = self.bus.query(self.keys.health("robot"), timeout=5.0).get("last_error")
-                raise RequestError(f"the robot refused the pre-manipulation hand shape: {reason}", code="robot_refused")
+            wait_executed(self.bus, self.observer, self.seq, "the pre-manipulation hand shape")
         else:
             due = state.stamp + len(poses) * dt
             self.observer.wait_for(lambda: self.observer.latest_state.stamp >= due - 1e-6,
