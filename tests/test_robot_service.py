@@ -109,6 +109,21 @@ def servo_from_current(state: RobotState, offsets, hand=0.0, seq=1, dt=1 / 15):
     return ServoTarget(seq, state.stamp, dt, "palm", ["right"], poses, hands)
 
 
+def test_a_trajectory_the_table_blocks_fails_as_not_arrived_and_the_arm_holds(runtime, bus):
+    """A move held back by a collision the plan did not foresee (its end 2 cm into the table
+    top here) must not be reported as an arrival: the task would go on from where it stopped."""
+    q0 = d.initial_configuration()
+    into_table = arm_trajectory(q0, "right", np.array([0.4, -0.775, 0.787, -0.255, -0.079, -0.341]), duration=2.0,
+                                tid="into-table")
+    with pytest.raises(RemoteError, match="into-table ended .* rad from its goal") as err:
+        bus.query(bus.keys.robot_execute, into_table, timeout=60)
+    assert err.value.code == "not_arrived"
+    health = bus.query(bus.keys.health("robot"))
+    assert health["mode"] == "holding" and "from its goal" in health["last_error"]
+    palm_z = latest_state(bus).palm_poses[d.SIDES.index("right"), 2]
+    assert palm_z > 0.75   # held above the table top, not pressed through it
+
+
 def test_servo_follows_cartesian_targets_and_reports_done(runtime, bus):
     states = []
     bus.subscribe(bus.keys.robot_state, lambda s, k: states.append(s), decode=RobotState)

@@ -33,6 +33,7 @@ from shared.service import Service, main_for
 
 SETTLE_TOLERANCE = 0.01     # rad: a trajectory is done when every joint is this close
 SETTLE_TIMEOUT_S = 1.0
+ARRIVAL_TOLERANCE = 0.05    # rad: further than this from the goal after settling, the arm was held back
 
 
 @dataclass
@@ -154,7 +155,19 @@ class RobotNode(Service):
                 time.sleep(0.005)
         if ex.error:
             raise RequestError(f"trajectory {traj.trajectory_id} stopped: {ex.error}", code="execution_stopped")
-        error = self._settle(np.array(traj.position[-1]), ex.index)
+        goal = np.array(traj.position[-1])
+        error = self._settle(goal, ex.index)
+        if error > ARRIVAL_TOLERANCE:
+            # something held the arm back (a collision the plan did not foresee): the task
+            # must not go on from where the arm stopped as if it had arrived
+            q = self.driver.latest().position
+            joint = traj.joints[int(np.argmax(np.abs(q[ex.index] - goal)))]
+            with self.state_lock:
+                self.controller.hold(q, "did not arrive")
+            message = (f"trajectory {traj.trajectory_id} ended {error:.3f} rad from its goal ({joint}): "
+                       f"something held the arm back (a collision?)")
+            self.record_error(message)
+            raise RequestError(message, code="not_arrived", final_error_rad=error, joint=joint)
         return {"ok": True, "trajectory_id": traj.trajectory_id, "duration_s": traj.duration,
                 "final_error_rad": error, "t": self.driver.latest().stamp}
 
