@@ -119,6 +119,25 @@ def test_joint_targets_are_tracked_and_clipped_to_limits(world):
         world.set_targets(np.full(d.CANONICAL_DOF, np.nan))
 
 
+@pytest.mark.parametrize("joint", ["right_joint_1", "right_joint_4", "left_joint_6"])
+def test_every_arm_joint_keeps_up_with_a_ramp_at_95_percent_of_its_speed_limit(world, joint):
+    """The planner times moves up to the published limits (3.14 and 3.93 rad/s): an arm that
+    could not follow (PyBullet held them all at the thumb's 1.64 rad/s) lagged up to 0.8 rad
+    on long moves and swept its hand into the table."""
+    world.reset(make_scene("grasp_cup", "in", 0))
+    i = d.joint_index(joint)
+    speed = 0.95 * d.VELOCITY_LIMIT[i]
+    start = world.targets
+    lags = []
+    for k in range(1, 61):                        # 0.5 s of ramp
+        q = start.copy()
+        q[i] += speed * k * CONTROL_TICKS / 240
+        world.set_targets(q)
+        world.step(CONTROL_TICKS)
+        lags.append(q[i] - world.joint_state()[0][i])
+    assert max(lags) < 0.05
+
+
 def test_objects_rest_stably_under_the_robot(world):
     for task in ("grasp_cup", "take_mug", "hold_scanner", "grasp_sanitizer", "lift_tray", "pinch_toy"):
         world.reset(make_scene(task, "in", 3))

@@ -109,8 +109,12 @@ class SimWorld:
         self._forces = [d.joint_limits(n).effort for n in d.CANONICAL_JOINT_NAMES]
         self._gains = [ARM_POSITION_GAIN if n.split("_")[1] == "joint" else HAND_POSITION_GAIN
                        for n in d.CANONICAL_JOINT_NAMES]
-        for name, jid in zip(d.CANONICAL_JOINT_NAMES, self.canonical_ids):
-            p.changeDynamics(r, jid, maxJointVelocity=d.joint_limits(name).velocity, physicsClientId=c)
+        # PyBullet's maxJointVelocity is one clamp for the whole body, whichever link it is
+        # given with: set per joint, the last (the thumb's 1.64 rad/s) held the arms to 42 % of
+        # their speed, so fast planned moves lagged up to 0.8 rad and struck the table. The
+        # fastest joint's limit here; each joint's own is the robot service's (clamp_step, the
+        # trajectory checks), as on the real arms' controllers.
+        p.changeDynamics(r, -1, maxJointVelocity=float(d.VELOCITY_LIMIT.max()), physicsClientId=c)
         for side in d.SIDES:
             for name in d.all_hand_joint_names(side):
                 p.changeDynamics(r, self.link_ids[d.hand_link_name(name)], lateralFriction=HAND_FRICTION,
