@@ -43,7 +43,7 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "grasp_cu
 
 
 MIN_RUN_S = 8.0
-ALIGN_TRIES = 3
+ALIGN_TRIES = 2                  # holds after the first, to land on a camera tick
 
 
 def wait_executed(bus: Bus, observer: Observer, seq: int, what: str) -> RobotState:
@@ -67,19 +67,22 @@ def align_to_camera(bus: Bus, observer: Observer, state: RobotState, next_seq, p
     arrives, and a hold computed from it lands off the camera's ticks. Only the state the
     robot reports after a hold of ours is surely now, so hold at least once, then check."""
     period = round(physics_hz / camera_hz)
-    known_now = False
+
+    def hold(state: RobotState, ticks: int) -> RobotState:
+        seq, now = next_seq(), current_action(state)
+        bus.put(bus.keys.robot_servo, ServoTarget(seq, state.stamp, ticks / physics_hz, "palm", list(d.SIDES),
+                                                  now[None, :, :7].copy(), now[None, :, 7:].copy()))
+        return wait_executed(bus, observer, seq, "to hold still for the camera")
+
+    state = hold(state, (-state.tick) % period or period)
     for _ in range(ALIGN_TRIES):
-        wait_ticks = (-state.tick) % period
-        if wait_ticks == 0 and known_now:
+        if state.tick % period == 0:
             return state
-        seq = next_seq()
-        now = current_action(state)
-        bus.put(bus.keys.robot_servo, ServoTarget(seq, state.stamp, (wait_ticks or period) / physics_hz, "palm",
-                                                  list(d.SIDES), now[None, :, :7].copy(), now[None, :, 7:].copy()))
-        state = wait_executed(bus, observer, seq, "to hold still for the camera")
-        known_now = True
-    raise RequestError(f"the robot's clock (tick {state.tick}) does not land on the camera's (every {period} ticks)",
-                       code="camera_misaligned")
+        state = hold(state, (-state.tick) % period)
+    if state.tick % period:
+        raise RequestError(f"the robot's clock (tick {state.tick}) does not land on the camera's "
+                           f"(every {period} ticks)", code="camera_misaligned")
+    return state
 
 
 @dataclass
