@@ -35,7 +35,7 @@ def planner():
 # Seeds 0-4 of each task whose demonstrator works, and how many of them it must get right:
 # a little under what `ofa expert TASK --episodes 30` measured (docs/dataset.md), so a change
 # that breaks a grasp fails here.
-EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 4, "hold_scanner": 3, "take_mug": 4,
+EXPERT_FLOOR = {"grasp_cup": 4, "grasp_sanitizer": 4, "catch_loopy": 4, "hold_scanner": 4, "take_mug": 4,
                 "lift_tray": 4, "pinch_toy": 4}
 
 
@@ -216,6 +216,14 @@ def test_the_tray_stays_on_the_fingertips_through_the_lift(world, planner):
     result = run_expert_episode(world, "lift_tray", 2, planner=planner)
     assert result["success"], result["status"]
     assert result["status"]["height"] >= 0.05 and result["status"]["tilt_deg"] < 10.0
+
+
+def test_the_sanitizer_stays_in_the_side_grasp_through_the_lift(world, planner):
+    # Seed 11: lifted in 2 s by arms that reach their full speed, the bottle slid out of the
+    # side grasp 3 cm up and fell on its side; lifted in 3 s it is held (30/30 on seeds 0-29).
+    result = run_expert_episode(world, "grasp_sanitizer", 11, planner=planner)
+    assert result["success"], result["status"]
+    assert result["status"]["height"] >= 0.05 and result["status"]["tilt_deg"] < 30.0
 
 
 def test_where_no_joint_space_arrival_is_clear_the_planners_path_is_taken(world, planner):
