@@ -84,6 +84,7 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
     launcher.up()
     try:
         bus = launcher.bus
+        twin = bus.query(bus.keys.sim_scene, timeout=30).get("twin_revision")
         for i in tqdm(range(episodes), desc=f"eval {task}/{split}", unit="ep", disable=not progress):
             episode_seed = seed + i
             bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": episode_seed}, timeout=30)
@@ -108,7 +109,8 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
                        + (f"; {failed_stage}: {result.get('error')}" if not truth.success else "") + ")")
     finally:
         launcher.down()
-    return summarize(records, policy=str(policy), task=task, split=split, seed=seed, seconds=time.monotonic() - t0)
+    return summarize(records, policy=str(policy), task=task, split=split, seed=seed, twin_revision=twin,
+                     seconds=time.monotonic() - t0)
 
 
 def summarize(records: list[dict], **meta) -> dict:
@@ -133,7 +135,8 @@ def summarize(records: list[dict], **meta) -> dict:
 def markdown(report: dict) -> str:
     low, high = report["ci95"]
     lines = [f"# ofa eval: {report['task']} ({report['split']} split)", "",
-             f"policy `{report['policy']}`, {report['episodes']} episodes from seed {report['seed']}, lockstep sim", "",
+             f"policy `{report['policy']}`, {report['episodes']} episodes from seed {report['seed']}, lockstep sim "
+             f"(twin revision {report.get('twin_revision') or '1 or unrecorded'})", "",
              f"**success {report['successes']}/{report['episodes']} = {100 * report['success_rate']:.0f} %** "
              f"(95 % CI {100 * low:.0f}–{100 * high:.0f} %); supervisor's verdict agrees with ground truth in "
              f"{100 * (report['verify_agreement'] or 0):.0f} % of episodes", "",

@@ -463,6 +463,7 @@ class CellResult:
     ci95: tuple[float, float]
     seed: int | None
     failures_by_stage: dict
+    twin_revision: int | None = None   # the sim's TWIN_REVISION; None: not recorded (before stop 23: 1)
 
     @property
     def percent(self) -> float:
@@ -486,7 +487,8 @@ def ledger_results(exp: Experiment, ledger: dict) -> dict[Cell, CellResult]:
         entry = ledger["cells"].get(cell.name)
         if entry and entry.get("episodes"):
             results[cell] = CellResult(entry["successes"], entry["episodes"], tuple(entry["ci95"]),
-                                       entry.get("seed"), entry.get("failures_by_stage") or {})
+                                       entry.get("seed"), entry.get("failures_by_stage") or {},
+                                       entry.get("twin_revision"))
     return results
 
 
@@ -506,7 +508,7 @@ def record_measurements(exp: Experiment, root: Path, ledger: dict) -> dict:
         report = read_json(artifacts.report_json(cell))
         if report and report.get("episodes"):
             cells[cell.name] = {key: report.get(key) for key in
-                                ("successes", "episodes", "ci95", "seed", "failures_by_stage")}
+                                ("successes", "episodes", "ci95", "seed", "failures_by_stage", "twin_revision")}
         config = read_json(artifacts.checkpoint(cell) / "config.json")
         provenance = (config or {}).get("provenance", {})
         if config is not None and provenance.get("complete", True):   # a partial one is work, not a result
@@ -608,6 +610,19 @@ def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
     return lines + ["| " + " | ".join(row) + " |" for row in rows]
 
 
+def twin_revisions_line(results: dict[Cell, CellResult], paper: dict) -> str:
+    """Which cells ran on which revision of the twin (services/sim/world.py, TWIN_REVISION)."""
+    by_revision: dict[int, list[str]] = {}
+    for cell, result in results.items():
+        name = f"{paper['task_names'].get(cell.task, cell.task)} {paper['method_names'].get(cell.method, cell.method)}"
+        by_revision.setdefault(result.twin_revision or 1, []).append(f"{name} {cell.demos} demos")
+    parts = [f"revision {rev}: " + (", ".join(sorted(names)) if len(names) <= 8 else f"{len(names)} cells")
+             for rev, names in sorted(by_revision.items())]
+    return ("- The twin's revision (`TWIN_REVISION` in services/sim/world.py; 1 before stop 23, when every "
+            "joint was held to 1.64 rad/s; 2: the arms at their published speeds), per cell: "
+            + ("; ".join(parts) or MISSING) + ".")
+
+
 def results_markdown(exp: Experiment, ledger: dict, paper: dict, options: RunOptions, plot_name: str) -> str:
     """The results page of ``exp`` from the ledger (:func:`record_measurements` has put the run's
     own measurements in it)."""
@@ -638,6 +653,7 @@ def results_markdown(exp: Experiment, ledger: dict, paper: dict, options: RunOpt
               f"- Cells accumulate in `{LEDGER_NAME}` beside this file, from every machine that ran some: each "
               f"cell's dataset was collected there by the demonstrator of that day, so cells of different "
               f"dates rest on demonstrations of different demonstrator versions.",
+              twin_revisions_line(results, paper),
               f"- Written: {time.strftime('%Y-%m-%d %H:%M %Z')}.", "",
               "## Checkpoints", ""]
     built, needed = checkpoint_rows(exp, ledger), len({c.checkpoint_name for c in exp.cells})

@@ -26,11 +26,11 @@ def records():
 
 
 def test_summary_and_report_are_well_formed(tmp_path):
-    report = summarize(records(), policy="ckpt", task="grasp_cup", split="in", seed=0, seconds=80.0)
+    report = summarize(records(), policy="ckpt", task="grasp_cup", split="in", seed=0, twin_revision=2, seconds=80.0)
     assert report["successes"] == 2 and report["success_rate"] == 0.5
     assert report["failures_by_stage"] == {"MANIPULATE": 1, "VERIFY": 1}
     assert report["verify_agreement"] == 0.75 and report["stage_ms_median"]["LOCATE"] == 100.0
     text = markdown(report)
-    assert "success 2/4 = 50 %" in text and "| MANIPULATE | 1 |" in text
+    assert "success 2/4 = 50 %" in text and "| MANIPULATE | 1 |" in text and "twin revision 2" in text
     write_report(report, tmp_path / "r")
     assert json.loads((tmp_path / "r.json").read_text())["episodes"] == 4 and (tmp_path / "r.md").exists()

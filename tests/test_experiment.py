@@ -63,11 +63,13 @@ class StandIns:
         write_fake_report(report, min(self.successes, episodes), episodes, seed)
 
 
-def write_fake_report(report: Path, successes: int, episodes: int, seed: int = ex.EVAL_SEED) -> None:
+def write_fake_report(report: Path, successes: int, episodes: int, seed: int = ex.EVAL_SEED,
+                      twin_revision: int | None = None) -> None:
     report.parent.mkdir(parents=True, exist_ok=True)
     report.with_suffix(".json").write_text(json.dumps({
         "successes": successes, "episodes": episodes, "ci95": list(wilson_interval(successes, episodes)),
-        "seed": seed, "failures_by_stage": {"MANIPULATE": episodes - successes} if episodes > successes else {}}))
+        "seed": seed, "failures_by_stage": {"MANIPULATE": episodes - successes} if episodes > successes else {},
+        **({"twin_revision": twin_revision} if twin_revision else {})}))
 
 
 def quiet() -> ex.Progress:
@@ -286,6 +288,18 @@ def test_cells_measured_on_another_machine_stay_in_the_results_and_a_new_measure
     ledger = ex.read_ledger(out / ex.LEDGER_NAME)
     assert ledger["cells"]["take_mug-ofa-30-in"]["successes"] == 1
     assert set(ledger["checkpoints"]) == {"grasp_cup-ofa-30", "take_mug-ofa-30"}
+
+
+def test_the_results_say_which_revision_of_the_twin_each_cell_ran_on(tmp_path):
+    """Cells of different twin revisions are not comparable: a reader must see which is which,
+    and the ones measured before revisions were recorded count as revision 1."""
+    root, out = tmp_path / "experiments", tmp_path / "docs" / "results"
+    write_fake_report(ex.Artifacts(root).report(ex.Cell("catch_loopy", "ofa", 30, "in")), 3, 4, twin_revision=2)
+    write_fake_report(ex.Artifacts(root).report(ex.Cell("grasp_cup", "ofa", 30, "in")), 2, 4)
+    md, _ = ex.write_results(ex.experiment("table1"), root, out)
+    line = next(line for line in md.read_text().splitlines() if "twin's revision" in line)
+    assert "revision 1: Grasp Cup OFA 30 demos; revision 2: Catch Loopy OFA 30 demos." in line
+    assert ex.read_ledger(out / ex.LEDGER_NAME)["cells"]["catch_loopy-ofa-30-in"]["twin_revision"] == 2
 
 
 def test_a_cell_the_ledger_holds_is_not_built_again_unless_remeasured(tmp_path):

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import rerun as rr
 
-from services.sim.world import SimWorld
+from services.sim.world import TWIN_REVISION, SimWorld
 from shared import viz
 from shared.bus import Request
 from shared.config import load_config
@@ -275,7 +275,7 @@ class SimNode(Service):
 
     def scene_info(self) -> dict:
         cfg, w = self.config, self.world
-        return {"mode": cfg.mode, "physics_hz": cfg.physics_hz, "camera_hz": cfg.camera_hz,
+        return {"mode": cfg.mode, "twin_revision": TWIN_REVISION, "physics_hz": cfg.physics_hz, "camera_hz": cfg.camera_hz,
                 "cameras": cfg.cameras, "size": [cfg.width, cfg.height], "tick": w.tick, "time": w.time,
                 "scene": w.scene.to_json()}
 
