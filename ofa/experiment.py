@@ -47,6 +47,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
+from services.sim.revision import TWIN_REVISIONS
+
 PAPER_RESULTS_PATH = Path(__file__).parent / "data" / "paper_results.json"
 DEFAULT_ROOT = Path("experiments")
 DEFAULT_RESULTS_DIR = Path("docs/results")
@@ -611,15 +613,15 @@ def _markdown_table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def twin_revisions_line(results: dict[Cell, CellResult], paper: dict) -> str:
-    """Which cells ran on which revision of the twin (services/sim/world.py, TWIN_REVISION)."""
+    """Which cells ran on which revision of the twin (unrecorded: 1)."""
     by_revision: dict[int, list[str]] = {}
     for cell, result in results.items():
         name = f"{paper['task_names'].get(cell.task, cell.task)} {paper['method_names'].get(cell.method, cell.method)}"
         by_revision.setdefault(result.twin_revision or 1, []).append(f"{name} {cell.demos} demos")
     parts = [f"revision {rev}: " + (", ".join(sorted(names)) if len(names) <= 8 else f"{len(names)} cells")
              for rev, names in sorted(by_revision.items())]
-    return ("- The twin's revision (`TWIN_REVISION` in services/sim/world.py; 1 before stop 23, when every "
-            "joint was held to 1.64 rad/s; 2: the arms at their published speeds), per cell: "
+    meanings = "; ".join(f"{rev}: {about}" for rev, about in TWIN_REVISIONS.items())
+    return (f"- The twin's revision (`TWIN_REVISION` in services/sim/revision.py; {meanings}), per cell: "
             + ("; ".join(parts) or MISSING) + ".")
 
 

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import rerun as rr
 
-from services.sim.world import TWIN_REVISION, SimWorld
+from services.sim.revision import TWIN_REVISION
+from services.sim.world import SimWorld
 from shared import viz
 from shared.bus import Request
 from shared.config import load_config

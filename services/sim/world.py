@@ -27,10 +27,6 @@ from shared.objects.scenes import Scene
 from shared.robot import description as d
 from shared.robot.urdf import URDF_PATH
 
-# The twin's revision, recorded with every evaluation: results of different revisions are not
-# comparable. 1: until stop 23, PyBullet held every joint to the thumb's 1.64 rad/s; 2: the
-# arms reach their published speeds.
-TWIN_REVISION = 2
 # Hand links get rubber-like fingertip friction; objects carry their own (catalog).
 HAND_FRICTION = 1.5
 ARM_POSITION_GAIN = 0.3
