@@ -90,11 +90,31 @@ def planner_paths(bus: Bus, object_name: str, pose: dict):
     return path
 
 
+def _planner_camera(bus: Bus) -> dict:
+    health = bus.query(bus.keys.health("planner"), timeout=5.0)
+    return {"frames": int(health["frames"]), "frame_stamp": health.get("frame_stamp")}
+
+
+def _wait_for_planner_frame(bus: Bus, frames_before: int, timeout_s: float = WAIT_S) -> None:
+    """Wait until the planner holds the camera frame of the reset (stamp 0): without it the
+    planner would refuse (no frame yet) or build its obstacles from the previous scene."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        camera = _planner_camera(bus)
+        if camera["frames"] > frames_before and camera["frame_stamp"] == 0.0:
+            return
+        if time.monotonic() > deadline:
+            raise ObserverTimeout(f"the planner has not received the camera frame of the reset in {timeout_s:.0f} s "
+                                  f"(frames {camera['frames']}, newest stamp {camera['frame_stamp']})")
+        time.sleep(0.02)
+
+
 def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, split: str, kin: RobotKinematics,
                    seq_base: int, keep_failures: bool) -> dict:
     """One attempt: reset, plan, stream, record; saves the episode when it succeeded."""
     spec = task_spec(task)
     recorder.clear()
+    planner_frames = _planner_camera(bus)["frames"]
     bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": seed}, timeout=WAIT_S)
     bus.query(bus.keys.robot_hold, {}, timeout=WAIT_S)
     truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
@@ -102,6 +122,7 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     T_object = transform_from_pose(truth["position"], truth["quaternion_xyzw"])
     recorder.wait_for(lambda: recorder.latest_state is not None and recorder.latest_state.stamp == 0.0,
                       "the robot state after the reset")
+    _wait_for_planner_frame(bus, planner_frames)
     expert = Expert(task, np.random.default_rng([seed, 0xE4]))
     # T_m as the planner chooses it at run time (from the true pose here, from perception there)
     reply = bus.query(bus.keys.planner_pre_manipulation, {"object": spec.object, "task": task, **truth}, timeout=WAIT_S)

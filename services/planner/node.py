@@ -74,7 +74,9 @@ class PlannerNode(Service):
 
     def health_details(self) -> dict:
         with self._lock:
-            return {"frames": self.frames, "robot_states": len(self._states), "plans": self.plans,
+            return {"frames": self.frames,
+                    "frame_stamp": None if self._frame is None else float(self._frame.stamp),
+                    "robot_states": len(self._states), "plans": self.plans,
                     "failures": self.failures, "last_plan_ms": self.last_plan_ms,
                     "voxels": None if self.core.obstacles is None else len(self.core.obstacles.voxels),
                     "viz_dropped": viz.dropped()}
