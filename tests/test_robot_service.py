@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
+import threading
 import time
 
 import numpy as np
@@ -122,6 +124,41 @@ def test_a_trajectory_the_table_blocks_fails_as_not_arrived_and_the_arm_holds(ru
     assert health["mode"] == "holding" and "from its goal" in health["last_error"]
     palm_z = latest_state(bus).palm_poses[d.SIDES.index("right"), 2]
     assert palm_z > 0.75   # held above the table top, not pressed through it
+
+
+def test_a_realtime_sim_that_stops_publishing_mid_move_makes_the_robot_hold(router, bus):
+    """The driver's watchdog: a sim frozen mid-trajectory (SIGSTOP: alive, silent) must stop the
+    move with a clear error instead of leaving it running open loop."""
+    sim = start(router, "services.sim.node", OFA_SIM_MODE="realtime", OFA_SIM_CAMERAS='["left"]')
+    robot = start(router, "services.robot.node")
+    try:
+        assert wait_for(lambda: {"sim", "robot"} <= bus.alive_services(timeout=0.3), timeout=60), "services did not start"
+        q0 = latest_state(bus).position
+        long_move = arm_trajectory(q0, "right", np.array([0.3, -0.2, 0.2, 0.1, -0.2, 0.3]), duration=6.0, tid="frozen")
+        box = {}
+
+        def execute():
+            try:
+                box["reply"] = bus.query(bus.keys.robot_execute, long_move, timeout=60)
+            except RemoteError as exc:
+                box["error"] = exc
+        thread = threading.Thread(target=execute)
+        thread.start()
+        time.sleep(1.0)
+        sim.send_signal(signal.SIGSTOP)
+        thread.join(30)
+        sim.send_signal(signal.SIGCONT)
+        assert "error" in box, box
+        assert box["error"].code == "execution_stopped"
+        assert "frozen stopped: no joint state from the driver" in str(box["error"])
+        health = bus.query(bus.keys.health("robot"))
+        assert health["mode"] == "holding" and "no joint state" in health["last_error"]
+    finally:
+        sim.send_signal(signal.SIGCONT)
+        for p in (sim, robot):
+            p.terminate()
+        for p in (sim, robot):
+            assert p.wait(15) == 0
 
 
 def test_servo_follows_cartesian_targets_and_reports_done(runtime, bus):

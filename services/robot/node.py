@@ -41,7 +41,10 @@ class RobotConfig:
     driver: str = "sim"
     control_hz: float = 120.0
     stale_after_s: float = 0.5
-    state_timeout_s: float = 0.5     # realtime: no joint state for this long -> hold
+    # realtime: no joint state for this long -> hold. The simulated driver's states pause while
+    # the sim renders a camera frame; on a loaded 2-core machine one render took up to 0.48 s
+    # (and 0.5 s failed every other `make demo` at MOVE): a dead sim is still caught in 1.5 s.
+    state_timeout_s: float = 1.5
     viz_hz: float = 15.0
 
 
@@ -115,7 +118,8 @@ class RobotNode(Service):
             elif now - last_fresh > self.config.state_timeout_s:
                 with self.state_lock:
                     if self.controller.mode in ("executing", "servo"):
-                        self.controller.hold(state.position, "no joint state from the driver: holding")
+                        self.controller.hold(state.position, f"no joint state from the driver for "
+                                                             f"{now - last_fresh:.1f} s: holding")
                         self.record_error(self.controller.last_error)
             with self.state_lock:
                 target = self.controller.targets(state.stamp, state.position)
