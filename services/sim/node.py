@@ -34,6 +34,8 @@ from shared.service import Service, main_for
 MAX_STEPS_PER_REQUEST = 240 * 120
 REPEAT_IDLE_FRAMES_S = 1.0   # lockstep: re-send the last frames this often while time stands still
 
+SKIP_REPORT_S = 5.0     # realtime: how often falling behind the wall clock is logged
+
 
 @dataclass
 class SimConfig:
@@ -77,6 +79,7 @@ class SimNode(Service):
         self.pending_targets = None
         self.resets = 0
         self.frames_published = 0
+        self.ticks_skipped = 0          # realtime: physics time dropped to keep up with the wall clock
         self.last_frames: dict[str, CameraFrame] = {}
         self.wired = threading.Event()   # publishers declared: the world may start publishing
         self.world_thread = threading.Thread(target=self.run_world, name="world", daemon=True)
@@ -104,7 +107,8 @@ class SimNode(Service):
 
     def health_details(self) -> dict:
         return {"mode": self.config.mode, "tick": self.world.tick, "sim_time": round(self.world.time, 4),
-                "renderer": self.world.renderer, "frames_published": self.frames_published}
+                "renderer": self.world.renderer, "frames_published": self.frames_published,
+                "ticks_skipped": self.ticks_skipped}
 
     # ------------------------------------------------------------------ the world thread
     def on_world(self, fn, timeout_s: float = 300.0):
@@ -159,13 +163,19 @@ class SimNode(Service):
         """Physics paced to the wall clock; requests are served between physics steps."""
         hz = self.config.physics_hz
         start_wall, start_tick, resets = time.monotonic(), self.world.tick, self.resets
+        skips, worst, reported = 0, 0, time.monotonic()
         while not self.stop_event.is_set():
             self._serve_requests(timeout_s=0.0005)
             if self.resets != resets:  # a reset rewound time: re-anchor the clock
                 start_wall, start_tick, resets = time.monotonic(), self.world.tick, self.resets
             due = start_tick + int((time.monotonic() - start_wall) * hz)
             if due - self.world.tick > hz // 4:
-                self.log.warning("physics fell %d ticks behind the wall clock: skipping ahead", due - self.world.tick)
+                skips, worst = skips + 1, max(worst, due - self.world.tick)
+                self.ticks_skipped += due - self.world.tick
+                if time.monotonic() - reported > SKIP_REPORT_S:   # one line per interval, not per skip
+                    self.log.warning("physics fell behind the wall clock %d times in %.0f s (worst %d ticks): "
+                                     "skipping ahead", skips, time.monotonic() - reported, worst)
+                    skips, worst, reported = 0, 0, time.monotonic()
                 start_wall, start_tick = time.monotonic(), self.world.tick
                 continue
             while self.world.tick < due:
