@@ -108,18 +108,26 @@ def service_health(bus, names, timeout: float = 2.0) -> dict[str, dict]:
     return out
 
 
+def connect_bus(connect: str | None, robot: str | None):
+    """A bus session on the given router (default: the environment's), or None after saying why not."""
+    from shared.bus import Bus, BusConfig
+
+    config = BusConfig.from_env(**({"connect": [connect]} if connect else {}), robot=robot)
+    try:
+        return Bus(config)
+    except Exception as exc:
+        print(f"cannot reach the router at {', '.join(config.connect)}: {exc}", file=sys.stderr)
+        return None
+
+
 def cmd_status(args) -> int:
     from deploy.graph import bus_services
     from deploy.launcher import read_state
-    from shared.bus import Bus, BusConfig
 
     state = read_state(Path(args.runs), args.run_id)
     connect = args.connect or (state or {}).get("zenoh")
-    config = BusConfig.from_env(**({"connect": [connect]} if connect else {}), robot=args.robot)
-    try:
-        bus = Bus(config)
-    except Exception as exc:
-        print(f"cannot reach the router at {', '.join(config.connect)}: {exc}", file=sys.stderr)
+    bus = connect_bus(connect, args.robot)
+    if bus is None:
         return EXIT_BUS
     with bus:
         health = service_health(bus, [s.name for s in bus_services()])
@@ -190,7 +198,6 @@ def cmd_viewer(args) -> int:
 
 
 def cmd_task(args) -> int:
-    from shared.bus import Bus, BusConfig
     from shared.errors import OfaError
 
     if not args.instruction and not args.task:
@@ -199,11 +206,8 @@ def cmd_task(args) -> int:
     request = {"task": args.task} if args.task else {"instruction": args.instruction}
     if args.timeout:
         request["timeout_s"] = args.timeout
-    config = BusConfig.from_env(**({"connect": [args.connect]} if args.connect else {}), robot=args.robot)
-    try:
-        bus = Bus(config)
-    except Exception as exc:
-        print(f"cannot reach the router at {', '.join(config.connect)}: {exc}", file=sys.stderr)
+    bus = connect_bus(args.connect, args.robot)
+    if bus is None:
         return EXIT_BUS
     with bus:
         if not args.json:
