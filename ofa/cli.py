@@ -323,13 +323,13 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from ofa.evaluate import evaluate, markdown, write_report
+    from ofa.evaluate import evaluate, markdown, recordings_dir, write_report
     from shared.log import setup_logging
 
     setup_logging("eval", level="WARNING")
-    report = evaluate(Path(args.policy), args.task, args.split, args.episodes, args.seed, Path(args.runs),
-                      selector=args.selector)
     out = Path(args.out) if args.out else Path(args.runs) / f"eval-{args.task}-{args.split}"
+    report = evaluate(Path(args.policy), args.task, args.split, args.episodes, args.seed, Path(args.runs),
+                      selector=args.selector, recordings=recordings_dir(out), record=args.record)
     write_report(report, out)
     print(json.dumps({k: v for k, v in report.items() if k != "records"}, indent=2) if args.json else markdown(report))
     print(f"report: {out.with_suffix('.md')} and {out.with_suffix('.json')}", file=sys.stderr)
@@ -459,6 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1000, help="first scene seed (collection uses 0…: keep them apart)")
     p.add_argument("--selector", choices=["chunk", "ensemble"], default=None, help="action selection (default: the service's)")
     p.add_argument("--out", default=None, help="report path without suffix (default runs/eval-TASK-SPLIT)")
+    p.add_argument("--record", choices=["failures", "all", "none"], default="failures",
+                   help="which episodes get a Rerun recording, in OUT-recordings/ (default: the failed ones)")
     p.add_argument("--runs", default="runs")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)

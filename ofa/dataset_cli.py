@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
-from rerun.urdf import UrdfTree
 from tqdm import tqdm
 
 from services.policy.dataset import ACTION_NAMES, IMAGE_KEY, Dataset, DatasetError
@@ -27,7 +26,7 @@ from shared import viz
 from shared.observation import ObservationConfig, observation_images
 from shared.robot import description as d
 from shared.robot.kinematics import RobotKinematics
-from shared.robot.urdf import URDF_PATH
+from shared.robot.rerun_model import RobotModel
 
 EXIT_OK, EXIT_FAILED = 0, 1
 VIEW_DIR = Path("runs") / "dataset-view"
@@ -211,11 +210,9 @@ class _RobotModel:
     """The URDF in Rerun, posed from the measured joints (as the robot service shows it live)."""
 
     def __init__(self):
-        self.tree = UrdfTree.from_file_path(URDF_PATH)
-        self.tree.log_urdf_to_recording()
-        self.joints = [j for j in self.tree.joints() if j.joint_type in ("revolute", "continuous")]
+        self.model = RobotModel()
+        self.model.log_static()
 
     def log(self, q: np.ndarray) -> None:
-        positions = RobotKinematics.all_joint_positions(q)
-        for joint in self.joints:
-            rr.log(f"transforms/{joint.name}", joint.compute_transform(positions[joint.name], clamp=False))
+        for entity, transform in self.model.transforms(q):
+            rr.log(entity, transform)

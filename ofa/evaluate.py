@@ -7,7 +7,7 @@ brings the runtime up in lockstep with the checkpoint, and for every episode res
 task's success detector on the sim's ground truth (sampled while the task runs; evaluation is
 the one reader of ground truth). The supervisor's own verdict (from perception) is reported
 beside it. Output: success rate with a 95 % Wilson interval, failures by stage, timings, as
-JSON and Markdown.
+JSON and Markdown, and a Rerun recording of each failed episode (``ofa.episode_recording``).
 """
 
 from __future__ import annotations
@@ -42,8 +42,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 class GroundTruthWatcher:
     """Samples the target's true pose while a task runs and feeds the success detector."""
 
-    def __init__(self, bus, task: str, period_s: float = 0.05):
-        self.bus, self.spec, self.period_s = bus, task_spec(task), period_s
+    def __init__(self, bus, task: str, period_s: float = 0.05, on_sample=None):
+        self.bus, self.spec, self.period_s, self.on_sample = bus, task_spec(task), period_s, on_sample
         rest = bus.query(bus.keys.sim_ground_truth, timeout=10)["objects"][self.spec.object]
         self.detector = SuccessDetector.for_task(task, rest["position"], rest["quaternion_xyzw"])
         self.stop = threading.Event()
@@ -61,6 +61,8 @@ class GroundTruthWatcher:
     def sample(self):
         truth = self.bus.query(self.bus.keys.sim_ground_truth, timeout=10)
         obj = truth["objects"][self.spec.object]
+        if self.on_sample is not None:
+            self.on_sample(truth["time"], obj["position"], obj["quaternion_xyzw"])
         return self.detector.update(truth["time"], obj["position"], obj["quaternion_xyzw"])
 
     def _run(self):
@@ -71,9 +73,23 @@ class GroundTruthWatcher:
                 pass
 
 
+RECORD_CHOICES = ("failures", "all", "none")
+
+
+def wants_recording(record: str, success: bool) -> bool:
+    return record == "all" or (record == "failures" and not success)
+
+
 def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, seed: int = 0,
-             runs_root: Path = Path("runs"), progress: bool = True, selector: str | None = None) -> dict:
+             runs_root: Path = Path("runs"), progress: bool = True, selector: str | None = None,
+             recordings: Path | None = None, record: str = "failures") -> dict:
+    """``recordings``: the folder for the episodes' Rerun recordings (None: none are written);
+    ``record``: which episodes get one (failures, all, none)."""
+    from ofa.episode_recording import EpisodeRecorder
+
     task_spec(task)
+    if record not in RECORD_CHOICES:
+        raise ValueError(f"record must be one of {', '.join(RECORD_CHOICES)}, got {record!r}")
     env = {"OFA_SIM_MODE": "lockstep", "OFA_SIM_CAMERAS": '["left"]', "OFA_POLICY_CHECKPOINT": str(Path(policy).resolve())}
     if selector:
         env["OFA_POLICY_SELECTOR"] = selector
@@ -85,24 +101,35 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
     try:
         bus = launcher.bus
         twin = bus.query(bus.keys.sim_scene, timeout=30).get("twin_revision")
+        recorder = EpisodeRecorder(bus) if recordings is not None and record != "none" else None
         for i in tqdm(range(episodes), desc=f"eval {task}/{split}", unit="ep", disable=not progress):
             episode_seed = seed + i
             bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": episode_seed}, timeout=30)
             bus.query(bus.keys.robot_hold, {}, timeout=10)
             started = time.monotonic()
-            with GroundTruthWatcher(bus, task) as watcher:
+            if recorder is not None:
+                recorder.start()
+            with GroundTruthWatcher(bus, task, on_sample=recorder.add_truth if recorder else None) as watcher:
                 try:
                     result = bus.query(bus.keys.supervisor_task, {"task": task, "timeout_s": 240}, timeout=300)
                 except OfaError as exc:
                     result = {"ok": False, "success": False, "error": exc.message, "stages": []}
             truth = watcher.detector.last
             failed_stage = result.get("failed_stage") or ("VERIFY" if result.get("ok") and not truth.success else None)
+            recording = None
+            if recorder is not None:
+                recorder.stop()
+                if wants_recording(record, truth.success):
+                    outcome = "success" if truth.success else f"FAILED at {failed_stage}: {result.get('error')}"
+                    recording = str(recorder.write(Path(recordings) / f"seed-{episode_seed}.rrd",
+                                                   f"{task}-{split}-seed-{episode_seed}", task_spec(task).object, policy,
+                                                   outcome, truth))
             records.append({"seed": episode_seed, "success": bool(truth.success), "supervisor_success": bool(result.get("success")),
                             "failed_stage": None if truth.success else failed_stage, "error": None if truth.success else result.get("error"),
                             "lift_height": round(truth.height, 4), "held_for_s": round(truth.held_for, 3),
                             "peak_height": round(truth.peak_height, 4), "longest_hold_s": round(truth.longest_hold, 3),
                             "stages": {s["name"]: s["ms"] for s in result.get("stages", [])},
-                            "wall_s": round(time.monotonic() - started, 2)})
+                            "wall_s": round(time.monotonic() - started, 2), "recording": recording})
             tqdm.write(f"  seed {episode_seed}: {'success' if truth.success else 'FAILED'} "
                        f"(lifted at most {truth.peak_height * 100:.1f} cm, held at most {truth.longest_hold:.1f} s, "
                        f"now {truth.height * 100:.1f} cm"
@@ -144,7 +171,17 @@ def markdown(report: dict) -> str:
     lines += [f"| {stage} | {count} |" for stage, count in sorted(report["failures_by_stage"].items())] or ["| – | 0 |"]
     lines += ["", "| stage | median ms |", "|---|---|"]
     lines += [f"| {s} | {ms:.0f} |" for s, ms in report["stage_ms_median"].items() if ms is not None]
+    failed = [r for r in report["records"] if not r["success"]]
+    if failed:
+        lines += ["", "| failed seed | stage | why | Rerun recording |", "|---|---|---|---|"]
+        lines += [f"| {r['seed']} | {r['failed_stage']} | {(r.get('error') or '').replace('|', '/')} | "
+                  f"{'`' + r['recording'] + '`' if r.get('recording') else '–'} |" for r in failed]
     return "\n".join(lines) + "\n"
+
+
+def recordings_dir(report: Path) -> Path:
+    """Where the episodes' recordings of the report at ``report`` (no suffix) go."""
+    return report.with_name(report.name + "-recordings")
 
 
 def write_report(report: dict, out: Path) -> None:

@@ -277,9 +277,9 @@ def runtime_stages(runs_root: Path, train_steps: int | None = None, threads: int
             raise ExperimentError(f"ofa train {shlex.join(argv)} failed (exit {rc})")
 
     def evaluate_stage(checkpoint: Path, task: str, split: str, episodes: int, seed: int, report: Path) -> None:
-        from ofa.evaluate import evaluate, write_report
+        from ofa.evaluate import evaluate, recordings_dir, write_report
 
-        write_report(evaluate(checkpoint, task, split, episodes, seed, runs_root), report)
+        write_report(evaluate(checkpoint, task, split, episodes, seed, runs_root, recordings=recordings_dir(report)), report)
 
     return Stages(collect_stage, train_stage, evaluate_stage)
 

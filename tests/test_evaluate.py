@@ -1,10 +1,12 @@
-"""Evaluation arithmetic and reports (the runs themselves are exercised end to end elsewhere)."""
+"""Evaluation: the arithmetic, the reports, and one tiny seeded run through the whole runtime."""
 
 import json
+from pathlib import Path
 
 import pytest
 
-from ofa.evaluate import markdown, summarize, wilson_interval, write_report
+from ofa.evaluate import (evaluate, markdown, recordings_dir, summarize, wants_recording, wilson_interval,
+                          write_report)
 
 
 @pytest.mark.parametrize("k, n, low, high", [
@@ -32,5 +34,37 @@ def test_summary_and_report_are_well_formed(tmp_path):
     assert report["verify_agreement"] == 0.75 and report["stage_ms_median"]["LOCATE"] == 100.0
     text = markdown(report)
     assert "success 2/4 = 50 %" in text and "| MANIPULATE | 1 |" in text and "twin revision 2" in text
+    assert "| 1 | MANIPULATE | x | – |" in text and "| 3 | VERIFY |" in text   # each failure, no recording here
     write_report(report, tmp_path / "r")
     assert json.loads((tmp_path / "r.json").read_text())["episodes"] == 4 and (tmp_path / "r.md").exists()
+
+
+def test_only_the_chosen_episodes_get_a_recording():
+    assert [wants_recording("failures", ok) for ok in (True, False)] == [False, True]
+    assert [wants_recording("all", ok) for ok in (True, False)] == [True, True]
+    assert [wants_recording("none", ok) for ok in (True, False)] == [False, False]
+
+
+def test_a_tiny_seeded_eval_reports_and_records_its_episode(tmp_path):
+    """One episode of the shipped checkpoint through the whole runtime, recorded (``all``)."""
+    from rerun.chunk import RrdReader
+
+    from services.policy.node import SHIPPED_CHECKPOINT
+
+    out = tmp_path / "report"
+    report = evaluate(SHIPPED_CHECKPOINT, "grasp_cup", "in", episodes=1, seed=1000, runs_root=tmp_path / "runs",
+                      progress=False, recordings=recordings_dir(out), record="all")
+    write_report(report, out)
+    assert report["episodes"] == 1 and report["seed"] == 1000 and report["twin_revision"] >= 2
+    (episode,) = report["records"]
+    assert episode["seed"] == 1000 and set(episode["stages"]) >= {"LOCATE", "POSE", "PLAN", "MOVE", "MANIPULATE"}
+    low, high = report["ci95"]
+    assert (low, high) == pytest.approx(wilson_interval(report["successes"], 1))
+    assert json.loads(out.with_suffix(".json").read_text())["records"][0]["recording"] == episode["recording"]
+
+    recording = Path(episode["recording"])
+    assert recording.parent == recordings_dir(out) and recording.name == "seed-1000.rrd"
+    entities = RrdReader(recording).stream().collect().summary()
+    for entity in ("/summary", "/world/head/left/rgb", "/transforms/right_joint_1", "/joints/right_joint_1",
+                   "/world/object", "/world/object/mesh", "/world/palm/right/path", "/supervisor/stages"):
+        assert entity + " " in entities, entity

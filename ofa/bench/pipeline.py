@@ -68,7 +68,6 @@ from shared.messages import RobotState
 
 GOAL_S = 0.5
 # The policy service's default, named here so the bench does not import torch for a path.
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[2] / "services" / "policy" / "checkpoints" / "grasp_cup_ofa"
 FIRST_SEED = 1000
 MOVED_RAD = 1e-4      # joint motion that counts as "the robot moved" (a held arm jitters far less)
 TASK_TIMEOUT_S = 300
@@ -239,6 +238,8 @@ def _record(samples: dict, t_query: float, t_reply: float, reply: dict, seed: in
 
 def bench_pipeline(tasks: int = 5, task: str = "grasp_cup", seed: int = 0, runs_root: Path = Path("runs"),
                    progress: bool = True) -> dict:
+    from services.policy.node import SHIPPED_CHECKPOINT   # (its import brings torch: only when run)
+
     env = {"OFA_SIM_MODE": "lockstep", "OFA_SIM_CAMERAS": '["left"]', "OFA_POLICY_CHECKPOINT": str(SHIPPED_CHECKPOINT)}
     run_id = f"bench-pipeline-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
     launcher = Launcher(LaunchOptions(run_id=run_id, runs_root=runs_root, zenoh_port=free_port(), rerun=False,

@@ -246,18 +246,13 @@ class RobotViz:
     """The robot model in Rerun, animated from joint states."""
 
     def __init__(self):
-        from rerun.urdf import UrdfTree
+        from shared.robot.rerun_model import RobotModel
 
-        from shared.robot.urdf import URDF_PATH
-
-        self.tree = UrdfTree.from_file_path(URDF_PATH)
-        self.tree.log_urdf_to_recording()  # geometry and static transforms, once
-        self.joints = [j for j in self.tree.joints() if j.joint_type in ("revolute", "continuous")]
+        self.model = RobotModel()
+        self.model.log_static()
 
     def log(self, t: float, q: np.ndarray) -> None:
-        positions = RobotKinematics.all_joint_positions(q)
-        viz.log_batch([(f"transforms/{j.name}", j.compute_transform(positions[j.name], clamp=False))
-                       for j in self.joints], sim_time=t)
+        viz.log_batch(self.model.transforms(q), sim_time=t)
 
 
 if __name__ == "__main__":
