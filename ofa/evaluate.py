@@ -19,6 +19,7 @@ import time
 import uuid
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from deploy.graph import GRAPH
@@ -45,6 +46,7 @@ class GroundTruthWatcher:
     def __init__(self, bus, task: str, period_s: float = 0.05, on_sample=None):
         self.bus, self.spec, self.period_s, self.on_sample = bus, task_spec(task), period_s, on_sample
         rest = bus.query(bus.keys.sim_ground_truth, timeout=10)["objects"][self.spec.object]
+        self.rest_position = np.asarray(rest["position"], dtype=float)
         self.detector = SuccessDetector.for_task(task, rest["position"], rest["quaternion_xyzw"])
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -115,6 +117,9 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
                 except OfaError as exc:
                     result = {"ok": False, "success": False, "error": exc.message, "stages": []}
             truth = watcher.detector.last
+            estimate = (result.get("pose") or {}).get("position")
+            pose_error_mm = None if estimate is None else round(
+                1000 * float(np.linalg.norm(np.asarray(estimate) - watcher.rest_position)), 1)
             failed_stage = result.get("failed_stage") or ("VERIFY" if result.get("ok") and not truth.success else None)
             recording = None
             if recorder is not None:
@@ -129,6 +134,7 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
                             "lift_height": round(truth.height, 4), "held_for_s": round(truth.held_for, 3),
                             "peak_height": round(truth.peak_height, 4), "longest_hold_s": round(truth.longest_hold, 3),
                             "stages": {s["name"]: s["ms"] for s in result.get("stages", [])},
+                            "pose_error_mm": pose_error_mm,   # perception's position against the truth at rest
                             "wall_s": round(time.monotonic() - started, 2), "recording": recording})
             tqdm.write(f"  seed {episode_seed}: {'success' if truth.success else 'FAILED'} "
                        f"(lifted at most {truth.peak_height * 100:.1f} cm, held at most {truth.longest_hold:.1f} s, "
@@ -154,9 +160,12 @@ def summarize(records: list[dict], **meta) -> dict:
             stage_ms.setdefault(name, []).append(ms)
     median = lambda xs: sorted(xs)[len(xs) // 2] if xs else None
     agree = sum(r["success"] == r["supervisor_success"] for r in records)
+    pose_errors = [r["pose_error_mm"] for r in records if r.get("pose_error_mm") is not None]
     return {**meta, "episodes": n, "successes": k, "success_rate": k / n if n else 0.0, "ci95": [low, high],
             "failures_by_stage": by_stage, "stage_ms_median": {s: median(v) for s, v in stage_ms.items()},
-            "verify_agreement": agree / n if n else None, "records": records}
+            "verify_agreement": agree / n if n else None,
+            "pose_error_mm": {"median": median(pose_errors), "max": max(pose_errors)} if pose_errors else None,
+            "records": records}
 
 
 def markdown(report: dict) -> str:
@@ -166,15 +175,19 @@ def markdown(report: dict) -> str:
              f"(twin revision {report.get('twin_revision') or '1 or unrecorded'})", "",
              f"**success {report['successes']}/{report['episodes']} = {100 * report['success_rate']:.0f} %** "
              f"(95 % CI {100 * low:.0f}–{100 * high:.0f} %); supervisor's verdict agrees with ground truth in "
-             f"{100 * (report['verify_agreement'] or 0):.0f} % of episodes", "",
-             "| failed stage | episodes |", "|---|---|"]
+             f"{100 * (report['verify_agreement'] or 0):.0f} % of episodes", ""]
+    if report.get("pose_error_mm"):
+        lines += [f"perception's object position against the truth: median {report['pose_error_mm']['median']} mm, "
+                  f"worst {report['pose_error_mm']['max']} mm", ""]
+    lines += ["| failed stage | episodes |", "|---|---|"]
     lines += [f"| {stage} | {count} |" for stage, count in sorted(report["failures_by_stage"].items())] or ["| – | 0 |"]
     lines += ["", "| stage | median ms |", "|---|---|"]
     lines += [f"| {s} | {ms:.0f} |" for s, ms in report["stage_ms_median"].items() if ms is not None]
     failed = [r for r in report["records"] if not r["success"]]
     if failed:
-        lines += ["", "| failed seed | stage | why | Rerun recording |", "|---|---|---|---|"]
+        lines += ["", "| failed seed | stage | why | pose error (mm) | Rerun recording |", "|---|---|---|---|---|"]
         lines += [f"| {r['seed']} | {r['failed_stage']} | {(r.get('error') or '').replace('|', '/')} | "
+                  f"{r['pose_error_mm'] if r.get('pose_error_mm') is not None else '–'} | "
                   f"{'`' + r['recording'] + '`' if r.get('recording') else '–'} |" for r in failed]
     return "\n".join(lines) + "\n"
 

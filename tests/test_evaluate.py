@@ -20,6 +20,7 @@ def test_wilson_interval_for_known_counts(k, n, low, high):
 
 def records():
     base = {"supervisor_success": True, "error": None, "lift_height": 0.08, "held_for_s": 3.0, "wall_s": 20.0,
+            "pose_error_mm": 4.0,
             "stages": {"LOCATE": 100.0, "MANIPULATE": 9000.0}}
     return [dict(base, seed=0, success=True, failed_stage=None),
             dict(base, seed=1, success=False, failed_stage="MANIPULATE", supervisor_success=False, error="x"),
@@ -34,7 +35,8 @@ def test_summary_and_report_are_well_formed(tmp_path):
     assert report["verify_agreement"] == 0.75 and report["stage_ms_median"]["LOCATE"] == 100.0
     text = markdown(report)
     assert "success 2/4 = 50 %" in text and "| MANIPULATE | 1 |" in text and "twin revision 2" in text
-    assert "| 1 | MANIPULATE | x | – |" in text and "| 3 | VERIFY |" in text   # each failure, no recording here
+    assert "| 1 | MANIPULATE | x | 4.0 | – |" in text and "| 3 | VERIFY |" in text   # each failure, no recording here
+    assert report["pose_error_mm"] == {"median": 4.0, "max": 4.0} and "median 4.0 mm" in text
     write_report(report, tmp_path / "r")
     assert json.loads((tmp_path / "r.json").read_text())["episodes"] == 4 and (tmp_path / "r.md").exists()
 
@@ -58,6 +60,7 @@ def test_a_tiny_seeded_eval_reports_and_records_its_episode(tmp_path):
     assert report["episodes"] == 1 and report["seed"] == 1000 and report["twin_revision"] >= 2
     (episode,) = report["records"]
     assert episode["seed"] == 1000 and set(episode["stages"]) >= {"LOCATE", "POSE", "PLAN", "MOVE", "MANIPULATE"}
+    assert 0 <= episode["pose_error_mm"] < 20    # the supervisor's reply carries perception's pose
     low, high = report["ci95"]
     assert (low, high) == pytest.approx(wilson_interval(report["successes"], 1))
     assert json.loads(out.with_suffix(".json").read_text())["records"][0]["recording"] == episode["recording"]

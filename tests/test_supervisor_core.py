@@ -122,6 +122,7 @@ def test_stages_run_in_order_and_success_comes_from_verify():
     assert [s["name"] for s in result["stages"]] == list(STAGES)
     assert result["ok"] and result["success"] and result["error"] is None
     assert ports.calls == ["locate", "pose", "pre_manipulation", "plan", "execute", "manipulate"]
+    assert result["pose"] == {"position": [0.5, -0.2, 0.75], "quaternion_xyzw": [0, 0, 0, 1], "score": 0.8}
     assert progress[-1] == "DONE"
     _, result, _ = run(ScriptedPorts(), verify=lambda *a: {"success": False, "detail": "dropped it"})
     assert result["ok"] and not result["success"] and "dropped it" in result["error"]

@@ -169,6 +169,7 @@ class TaskRunner:
         try:
             self.stage("LOCATE", lambda: self.ports.locate(obj), describe=lambda r: f"found {obj} (confidence {r.get('confidence', r.get('score', 0)):.2f})")
             pose = self.stage("POSE", lambda: self.ports.pose(obj), describe=lambda r: f"score {r.get('score', 0):.2f}")
+            result["pose"] = {k: pose[k] for k in ("position", "quaternion_xyzw", "score") if k in pose}
             target = None
             if self.plan_arrival:
                 pm = self.stage("PRE_MANIPULATION", lambda: self.ports.pre_manipulation(obj, pose, hands),
