@@ -641,7 +641,7 @@ def results_markdown(exp: Experiment, ledger: dict, paper: dict, options: RunOpt
              f"{len(results)} of {len(exp.cells)} cells measured.", ""]
     lines += _markdown_table(header, results_rows(exp, results, paper))
     lines += ["", f"![ours vs paper]({plot_name})", "",
-              f"Paper source: {table['source']}."] + [f"Note: {n}" for n in paper.get("notes", [])]
+              f"Paper source: {table['source'].rstrip('.')}."] + [f"Note: {n}" for n in paper.get("notes", [])]
     lines += ["", "## How these numbers were made", "",
               f"- Command: `{options.command(exp)}` (re-running it skips what is built and resumes the rest).",
               "- Per cell it runs " + ", ".join(f"`{c}`" for c in stage_commands(exp, options)) + ".",
