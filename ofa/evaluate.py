@@ -118,8 +118,8 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
                     result = {"ok": False, "success": False, "error": exc.message, "stages": []}
             truth = watcher.detector.last
             estimate = (result.get("pose") or {}).get("position")
-            pose_error_mm = None if estimate is None else round(
-                1000 * float(np.linalg.norm(np.asarray(estimate) - watcher.rest_position)), 1)
+            pose_error_mm = None if estimate is None else round(   # the sim's depth is noise-free: ~0.05 mm
+                1000 * float(np.linalg.norm(np.asarray(estimate) - watcher.rest_position)), 2)
             failed_stage = result.get("failed_stage") or ("VERIFY" if result.get("ok") and not truth.success else None)
             recording = None
             if recorder is not None:
