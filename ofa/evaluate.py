@@ -13,6 +13,7 @@ JSON and Markdown, and a Rerun recording of each failed episode (``ofa.episode_r
 from __future__ import annotations
 
 import json
+import logging
 import math
 import threading
 import time
@@ -27,6 +28,8 @@ from deploy.launcher import Launcher, LaunchOptions, free_port
 from shared.errors import OfaError
 from shared.objects.scenes import task_spec
 from shared.success import SuccessDetector
+
+log = logging.getLogger("ofa.eval")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -105,45 +108,54 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
         twin = bus.query(bus.keys.sim_scene, timeout=30).get("twin_revision")
         recorder = EpisodeRecorder(bus) if recordings is not None and record != "none" else None
         for i in tqdm(range(episodes), desc=f"eval {task}/{split}", unit="ep", disable=not progress):
-            episode_seed = seed + i
-            bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": episode_seed}, timeout=30)
-            bus.query(bus.keys.robot_hold, {}, timeout=10)
-            started = time.monotonic()
-            if recorder is not None:
-                recorder.start()
-            with GroundTruthWatcher(bus, task, on_sample=recorder.add_truth if recorder else None) as watcher:
-                try:
-                    result = bus.query(bus.keys.supervisor_task, {"task": task, "timeout_s": 240}, timeout=300)
-                except OfaError as exc:
-                    result = {"ok": False, "success": False, "error": exc.message, "stages": []}
-            truth = watcher.detector.last
-            estimate = (result.get("pose") or {}).get("position")
-            pose_error_mm = None if estimate is None else round(   # the sim's depth is noise-free: ~0.05 mm
-                1000 * float(np.linalg.norm(np.asarray(estimate) - watcher.rest_position)), 2)
-            failed_stage = result.get("failed_stage") or ("VERIFY" if result.get("ok") and not truth.success else None)
-            recording = None
-            if recorder is not None:
-                recorder.stop()
-                if wants_recording(record, truth.success):
-                    outcome = "success" if truth.success else f"FAILED at {failed_stage}: {result.get('error')}"
-                    recording = str(recorder.write(Path(recordings) / f"seed-{episode_seed}.rrd",
-                                                   f"{task}-{split}-seed-{episode_seed}", task_spec(task).object, policy,
-                                                   outcome, truth))
-            records.append({"seed": episode_seed, "success": bool(truth.success), "supervisor_success": bool(result.get("success")),
-                            "failed_stage": None if truth.success else failed_stage, "error": None if truth.success else result.get("error"),
-                            "lift_height": round(truth.height, 4), "held_for_s": round(truth.held_for, 3),
-                            "peak_height": round(truth.peak_height, 4), "longest_hold_s": round(truth.longest_hold, 3),
-                            "stages": {s["name"]: s["ms"] for s in result.get("stages", [])},
-                            "pose_error_mm": pose_error_mm,   # perception's position against the truth at rest
-                            "wall_s": round(time.monotonic() - started, 2), "recording": recording})
-            tqdm.write(f"  seed {episode_seed}: {'success' if truth.success else 'FAILED'} "
-                       f"(lifted at most {truth.peak_height * 100:.1f} cm, held at most {truth.longest_hold:.1f} s, "
-                       f"now {truth.height * 100:.1f} cm"
-                       + (f"; {failed_stage}: {result.get('error')}" if not truth.success else "") + ")")
+            episode = run_episode(bus, policy, task, split, seed + i, recorder, recordings, record)
+            records.append(episode)
+            tqdm.write(f"  seed {episode['seed']}: {'success' if episode['success'] else 'FAILED'} "
+                       f"(lifted at most {episode['peak_height'] * 100:.1f} cm, held at most "
+                       f"{episode['longest_hold_s']:.1f} s, now {episode['lift_height'] * 100:.1f} cm"
+                       + (f"; {episode['failed_stage']}: {episode['error']}" if not episode["success"] else "") + ")")
     finally:
         launcher.down()
     return summarize(records, policy=str(policy), task=task, split=split, seed=seed, twin_revision=twin,
                      seconds=time.monotonic() - t0)
+
+
+def run_episode(bus, policy, task: str, split: str, seed: int, recorder=None, recordings: Path | None = None,
+                record: str = "failures") -> dict:
+    """One seeded episode: reset, the task through the supervisor, scored on the ground truth;
+    recorded into ``recordings`` when ``record`` asks for it."""
+    bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": seed}, timeout=30)
+    bus.query(bus.keys.robot_hold, {}, timeout=10)
+    started = time.monotonic()
+    if recorder is not None:
+        recorder.start()
+    with GroundTruthWatcher(bus, task, on_sample=recorder.add_truth if recorder else None) as watcher:
+        try:
+            result = bus.query(bus.keys.supervisor_task, {"task": task, "timeout_s": 240}, timeout=300)
+        except OfaError as exc:
+            result = {"ok": False, "success": False, "error": exc.message, "stages": []}
+    truth = watcher.detector.last
+    estimate = (result.get("pose") or {}).get("position")
+    pose_error_mm = None if estimate is None else round(   # the sim's depth is noise-free: ~0.05 mm
+        1000 * float(np.linalg.norm(np.asarray(estimate) - watcher.rest_position)), 2)
+    failed_stage = result.get("failed_stage") or ("VERIFY" if result.get("ok") and not truth.success else None)
+    recording = None
+    if recorder is not None:
+        recorder.stop()
+        if recordings is not None and wants_recording(record, truth.success):
+            outcome = "success" if truth.success else f"FAILED at {failed_stage}: {result.get('error')}"
+            try:
+                recording = str(recorder.write(Path(recordings) / f"seed-{seed}.rrd", f"{task}-{split}-seed-{seed}",
+                                               task_spec(task).object, policy, outcome, truth))
+            except OSError as exc:   # a full disk costs the recording, not the evaluation
+                log.warning("could not write the recording of seed %d: %s", seed, exc)
+    return {"seed": seed, "success": bool(truth.success), "supervisor_success": bool(result.get("success")),
+            "failed_stage": None if truth.success else failed_stage, "error": None if truth.success else result.get("error"),
+            "lift_height": round(truth.height, 4), "held_for_s": round(truth.held_for, 3),
+            "peak_height": round(truth.peak_height, 4), "longest_hold_s": round(truth.longest_hold, 3),
+            "stages": {s["name"]: s["ms"] for s in result.get("stages", [])},
+            "pose_error_mm": pose_error_mm,   # perception's position against the truth at rest
+            "wall_s": round(time.monotonic() - started, 2), "recording": recording}
 
 
 def summarize(records: list[dict], **meta) -> dict:
