@@ -153,6 +153,8 @@ def test_a_realtime_sim_that_stops_publishing_mid_move_makes_the_robot_hold(rout
         assert "frozen stopped: no joint state from the driver" in str(box["error"])
         health = bus.query(bus.keys.health("robot"))
         assert health["mode"] == "holding" and "no joint state" in health["last_error"]
+        # the freeze as the watchdog saw it, counted once the thawed sim's states come again
+        assert wait_for(lambda: bus.query(bus.keys.health("robot"))["longest_state_gap_s"] >= 1.5, timeout=10)
         # thawed, the sim drops the frozen time instead of racing through it
         assert wait_for(lambda: bus.query(bus.keys.health("sim"))["ticks_skipped"] >= 240, timeout=10)
     finally:

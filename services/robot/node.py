@@ -60,6 +60,7 @@ class RobotNode(Service):
         self.ticks_per_control = max(1, round(self.driver.physics_hz / cfg.control_hz))
         self.control_dt = self.ticks_per_control / self.driver.physics_hz
         self._local = threading.local()
+        self.longest_state_gap_s = 0.0   # realtime: the longest wait for a new joint state
         state = self.driver.wait_ready()
         self.state_lock = threading.RLock()   # the controller's state (short holds)
         self.motion_lock = threading.Lock()   # lockstep: one motion steps the sim at a time
@@ -85,7 +86,8 @@ class RobotNode(Service):
     def health_details(self) -> dict:
         c = self.controller
         return {"mode": c.mode, "lockstep": self.driver.lockstep, "control_hz": 1 / self.control_dt,
-                "servo_done": c.servo_done, "last_command_error": c.last_error}
+                "servo_done": c.servo_done, "last_command_error": c.last_error,
+                "longest_state_gap_s": round(self.longest_state_gap_s, 3)}   # realtime: the watchdog's margin
 
     # ------------------------------------------------------------------ state
     def publish_state(self, state) -> None:
@@ -114,6 +116,8 @@ class RobotNode(Service):
             state = self.driver.latest()
             now = time.monotonic()
             if state.tick != last_tick_seen:
+                if last_tick_seen >= 0:
+                    self.longest_state_gap_s = max(self.longest_state_gap_s, now - last_fresh)
                 last_tick_seen, last_fresh = state.tick, now
             elif now - last_fresh > self.config.state_timeout_s:
                 with self.state_lock:
