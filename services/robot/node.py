@@ -42,8 +42,8 @@ class RobotConfig:
     control_hz: float = 120.0
     stale_after_s: float = 0.5
     # realtime: no joint state for this long -> hold. The simulated driver's states pause while
-    # the sim renders a camera frame; on a loaded 2-core machine one render took up to 0.48 s
-    # (and 0.5 s failed every other `make demo` at MOVE): a dead sim is still caught in 1.5 s.
+    # the sim renders; on 2 shared cores one whole task waited up to 0.71 s for a state (and
+    # 0.5 s failed every other `make demo` at MOVE): a dead sim is still caught in 1.5 s.
     state_timeout_s: float = 1.5
     viz_hz: float = 15.0
 
