@@ -152,7 +152,8 @@ def _replay(dataset: Dataset, index: int) -> None:
     episode = dataset.episode(index)
     cfg = ObservationConfig(sides=tuple(meta.get("sides") or d.SIDES))
     kinematics = RobotKinematics()
-    robot = _RobotModel()
+    robot = RobotModel()   # the URDF, posed from the measured joints as the robot service shows it live
+    robot.log_static()
     _log_static(episode, meta)
     _log_series(episode)
     frames = len(episode["frame_index"])
@@ -174,7 +175,8 @@ def _replay(dataset: Dataset, index: int) -> None:
             rr.log(f"world/palm/{side}/now", rr.Points3D(episode["observation.palm_pose"][t, k, :3], radii=0.01))
         obj = episode["object_pose"][t]
         rr.log("world/object", rr.Transform3D(translation=obj[:3], quaternion=obj[3:]), rr.TransformAxes3D(0.08))
-        robot.log(q)
+        for entity, transform in robot.transforms(q):
+            rr.log(entity, transform)
 
 
 def _log_static(episode: dict, meta: dict) -> None:
@@ -204,15 +206,3 @@ def _log_series(episode: dict) -> None:
         rr.send_columns(f"state/{name}", indexes=indexes, columns=rr.Scalars.columns(scalars=state[:, j]))
     rr.send_columns("phase", indexes=indexes,
                     columns=rr.Scalars.columns(scalars=episode["phase"].astype(np.float64)))
-
-
-class _RobotModel:
-    """The URDF in Rerun, posed from the measured joints (as the robot service shows it live)."""
-
-    def __init__(self):
-        self.model = RobotModel()
-        self.model.log_static()
-
-    def log(self, q: np.ndarray) -> None:
-        for entity, transform in self.model.transforms(q):
-            rr.log(entity, transform)

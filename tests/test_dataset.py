@@ -364,6 +364,7 @@ def test_view_replays_an_episode_into_rerun(recorded, tmp_path, monkeypatch):
     assert dataset_cli.view(root, 0, save=rrd) == 0
     entities = {chunk.entity_path for chunk in rr.chunk.RrdReader(rrd).stream().to_chunks()}
     for entity in ("/world/head/left/rgb", "/world/head/left/rgb/focus", "/focus/right",
-                   "/world/palm/right/measured", "/world/pre_manipulation/right", "/action/right/x"):
+                   "/world/palm/right/measured", "/world/pre_manipulation/right", "/action/right/x",
+                   "/transforms/right_joint_1"):   # the robot model, posed from the recorded joints
         assert entity in entities
     assert dataset_cli.view(root, 9, save=rrd) == 1

@@ -67,7 +67,6 @@ from shared.errors import OfaError
 from shared.messages import RobotState
 
 GOAL_S = 0.5
-# The policy service's default, named here so the bench does not import torch for a path.
 FIRST_SEED = 1000
 MOVED_RAD = 1e-4      # joint motion that counts as "the robot moved" (a held arm jitters far less)
 TASK_TIMEOUT_S = 300
