@@ -325,10 +325,12 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     from ofa.evaluate import evaluate, markdown, recordings_dir, write_report
     from shared.log import setup_logging
+    from shared.objects.scenes import EVAL_SEED
 
     setup_logging("eval", level="WARNING")
     out = Path(args.out) if args.out else Path(args.runs) / f"eval-{args.task}-{args.split}"
-    report = evaluate(Path(args.policy), args.task, args.split, args.episodes, args.seed, Path(args.runs),
+    seed = EVAL_SEED if args.seed is None else args.seed
+    report = evaluate(Path(args.policy), args.task, args.split, args.episodes, seed, Path(args.runs),
                       selector=args.selector, recordings=recordings_dir(out), record=args.record)
     write_report(report, out)
     print(json.dumps({k: v for k, v in report.items() if k != "records"}, indent=2) if args.json else markdown(report))
@@ -456,7 +458,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", required=True)
     p.add_argument("--split", default="in", choices=["in", "position", "background"])
     p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--seed", type=int, default=1000, help="first scene seed (collection uses 0…: keep them apart)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="first scene seed (default: the evaluation seeds, apart from those demonstrations use)")
     p.add_argument("--selector", choices=["chunk", "ensemble"], default=None, help="action selection (default: the service's)")
     p.add_argument("--out", default=None, help="report path without suffix (default runs/eval-TASK-SPLIT)")
     p.add_argument("--record", choices=["failures", "all", "none"], default="failures",
@@ -493,7 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--problems", type=int, default=200, help="planner: planning problems")
     p.add_argument("--tasks-count", type=int, default=5, help="pipeline: tasks through the supervisor")
     p.add_argument("--task", default="grasp_cup", help="pipeline: the task to run")
-    p.add_argument("--seed", type=int, default=0, help="first seed (pipeline: scene seeds 1000 + seed, ...)")
+    p.add_argument("--seed", type=int, default=0, help="first seed (pipeline: offset from the evaluation scene seeds)")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -26,7 +26,7 @@ from tqdm import tqdm
 from deploy.graph import GRAPH
 from deploy.launcher import Launcher, LaunchOptions, free_port
 from shared.errors import OfaError
-from shared.objects.scenes import task_spec
+from shared.objects.scenes import EVAL_SEED, task_spec
 from shared.success import SuccessDetector
 
 log = logging.getLogger("ofa.eval")
@@ -85,7 +85,7 @@ def wants_recording(record: str, success: bool) -> bool:
     return record == "all" or (record == "failures" and not success)
 
 
-def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, seed: int = 0,
+def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, seed: int = EVAL_SEED,
              runs_root: Path = Path("runs"), progress: bool = True, selector: str | None = None,
              recordings: Path | None = None, record: str = "failures") -> dict:
     """``recordings``: the folder for the episodes' Rerun recordings (None: none are written);

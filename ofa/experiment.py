@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Callable
 
 from services.sim.revision import TWIN_REVISIONS
+from shared.objects.scenes import COLLECT_SEED, EVAL_SEED
 
 PAPER_RESULTS_PATH = Path(__file__).parent / "data" / "paper_results.json"
 DEFAULT_ROOT = Path("experiments")
@@ -57,8 +58,6 @@ LEDGER_PROVENANCE = ("demos", "steps", "complete", "seed", "device", "torch", "t
                      "samples_per_second", "git_commit", "created")   # what the ledger keeps of a checkpoint
 DEFAULT_EPISODES = 20           # evaluation episodes per cell (the paper ran 10)
 COLLECT_SPLIT = "in"            # demonstrations come from the collection area, as in the paper
-COLLECT_SEED = 0                # scene seeds 0… for demonstrations …
-EVAL_SEED = 1000                # … and 1000… for evaluation, so no test scene was demonstrated
 MISSING = "—"                   # a cell we have not run
 UNPUBLISHED = "n/a"             # a cell the paper gives no number for
 

@@ -4,7 +4,7 @@
 
 Brings the real runtime up with the launcher (sim in lockstep, left camera only, the shipped
 checkpoint ``services/policy/checkpoints/grasp_cup_ofa``, no Rerun viewer), and for each of N
-tasks resets the scene (seeds 1000 + seed, 1000 + seed + 1, …), sends ``supervisor/task``
+tasks resets the scene (the evaluation seeds ``EVAL_SEED`` + seed, + seed + 1, …), sends ``supervisor/task``
 exactly as a user does, and times the task on one clock, the bench's: raw Zenoh callbacks stamp
 the arrival of every ``supervisor/status``, ``policy/chunk`` and ``robot/state`` sample (the
 callbacks only append; decoding waits until the task is over).
@@ -65,9 +65,9 @@ from shared import codec
 from shared.bus import Bus, BusConfig, parse_json
 from shared.errors import OfaError
 from shared.messages import RobotState
+from shared.objects.scenes import EVAL_SEED
 
 GOAL_S = 0.5
-FIRST_SEED = 1000
 MOVED_RAD = 1e-4      # joint motion that counts as "the robot moved" (a held arm jitters far less)
 TASK_TIMEOUT_S = 300
 
@@ -254,7 +254,7 @@ def bench_pipeline(tasks: int = 5, task: str = "grasp_cup", seed: int = 0, runs_
             timeline = _Timeline(bus)
             try:
                 for i in range(tasks):
-                    task_seed = FIRST_SEED + seed + i
+                    task_seed = EVAL_SEED + seed + i
                     bus.query(bus.keys.sim_reset, {"task": task, "seed": task_seed}, timeout=30)
                     bus.query(bus.keys.robot_hold, {}, timeout=10)
                     time.sleep(0.2)  # the hold's robot state arrives: where the robot is before the query

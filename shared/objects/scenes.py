@@ -27,6 +27,8 @@ from .catalog import Catalog, UnknownObjectError, load_catalog, normalize_name
 TASKS_PATH = Path(__file__).with_name("tasks.json")
 TEXTURE_DIR = Path(__file__).with_name("textures")
 SPLITS = ("in", "position", "background")
+COLLECT_SEED = 0       # demonstrations draw scene seeds 0, 1, … and
+EVAL_SEED = 1000       # evaluations 1000, 1001, …: no scene a policy is tested on was demonstrated
 ROLES = ("target", "distractor")
 _MAX_TRIES = 200  # rejection sampling of one distractor position
 
