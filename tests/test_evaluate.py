@@ -7,6 +7,7 @@ import pytest
 
 from ofa.evaluate import (evaluate, markdown, recordings_dir, summarize, wants_recording, wilson_interval,
                           write_report)
+from shared.objects.scenes import COLLECT_SEED, EVAL_SEED
 
 
 @pytest.mark.parametrize("k, n, low, high", [
@@ -54,19 +55,19 @@ def test_a_tiny_seeded_eval_reports_and_records_its_episode(tmp_path):
     from services.policy.node import SHIPPED_CHECKPOINT
 
     out = tmp_path / "report"
-    report = evaluate(SHIPPED_CHECKPOINT, "grasp_cup", "in", episodes=1, seed=1000, runs_root=tmp_path / "runs",
+    report = evaluate(SHIPPED_CHECKPOINT, "grasp_cup", "in", episodes=1, runs_root=tmp_path / "runs",
                       progress=False, recordings=recordings_dir(out), record="all")
     write_report(report, out)
-    assert report["episodes"] == 1 and report["seed"] == 1000 and report["twin_revision"] >= 2
+    assert report["episodes"] == 1 and report["seed"] == EVAL_SEED != COLLECT_SEED and report["twin_revision"] >= 2
     (episode,) = report["records"]
-    assert episode["seed"] == 1000 and set(episode["stages"]) >= {"LOCATE", "POSE", "PLAN", "MOVE", "MANIPULATE"}
+    assert episode["seed"] == EVAL_SEED and set(episode["stages"]) >= {"LOCATE", "POSE", "PLAN", "MOVE", "MANIPULATE"}
     assert 0 <= episode["pose_error_mm"] < 20    # the supervisor's reply carries perception's pose
     low, high = report["ci95"]
     assert (low, high) == pytest.approx(wilson_interval(report["successes"], 1))
     assert json.loads(out.with_suffix(".json").read_text())["records"][0]["recording"] == episode["recording"]
 
     recording = Path(episode["recording"])
-    assert recording.parent == recordings_dir(out) and recording.name == "seed-1000.rrd"
+    assert recording.parent == recordings_dir(out) and recording.name == f"seed-{EVAL_SEED}.rrd"
     entities = RrdReader(recording).stream().collect().summary()
     for entity in ("/summary", "/world/head/left/rgb", "/transforms/right_joint_1", "/joints/right_joint_1",
                    "/world/object", "/world/object/mesh", "/world/palm/right/path", "/supervisor/stages"):
