@@ -124,7 +124,7 @@ def run_episode(bus, policy, task: str, split: str, seed: int, recorder=None, re
                 record: str = "failures") -> dict:
     """One seeded episode: reset, the task through the supervisor, scored on the ground truth;
     recorded into ``recordings`` when ``record`` asks for it."""
-    bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": seed}, timeout=30)
+    scene = bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": seed}, timeout=30)["scene"]
     bus.query(bus.keys.robot_hold, {}, timeout=10)
     started = time.monotonic()
     if recorder is not None:
@@ -155,7 +155,8 @@ def run_episode(bus, policy, task: str, split: str, seed: int, recorder=None, re
             "peak_height": round(truth.peak_height, 4), "longest_hold_s": round(truth.longest_hold, 3),
             "stages": {s["name"]: s["ms"] for s in result.get("stages", [])},
             "pose_error_mm": pose_error_mm,   # perception's position against the truth at rest
-            "wall_s": round(time.monotonic() - started, 2), "recording": recording}
+            "wall_s": round(time.monotonic() - started, 2), "recording": recording,
+            "scene": scene}   # what the episode faced: placements, table look, lighting
 
 
 def summarize(records: list[dict], **meta) -> dict:
@@ -197,11 +198,23 @@ def markdown(report: dict) -> str:
     lines += [f"| {s} | {ms:.0f} |" for s, ms in report["stage_ms_median"].items() if ms is not None]
     failed = [r for r in report["records"] if not r["success"]]
     if failed:
-        lines += ["", "| failed seed | stage | why | pose error (mm) | Rerun recording |", "|---|---|---|---|---|"]
+        looks = report["split"] == "background"   # only there does the table change from episode to episode
+        lines += ["", "| failed seed | stage | why | pose error (mm) |" + (" table |" if looks else "")
+                  + " Rerun recording |", "|---|---|---|---|" + ("---|" if looks else "") + "---|"]
         lines += [f"| {r['seed']} | {r['failed_stage']} | {(r.get('error') or '').replace('|', '/')} | "
                   f"{r['pose_error_mm'] if r.get('pose_error_mm') is not None else '–'} | "
-                  f"{'`' + r['recording'] + '`' if r.get('recording') else '–'} |" for r in failed]
+                  + (f"{table_look(r.get('scene'))} | " if looks else "")
+                  + f"{'`' + r['recording'] + '`' if r.get('recording') else '–'} |" for r in failed]
     return "\n".join(lines) + "\n"
+
+
+def table_look(scene: dict | None) -> str:
+    """The table an episode saw, e.g. ``stripes, tint (0.97, 0.88, 0.89)``; – for reports from before scenes
+    were recorded."""
+    if not scene:
+        return "–"
+    table = scene["table"]
+    return f"{table['texture'] or 'plain'}, tint ({', '.join(f'{c:.2f}' for c in table['rgba'][:3])})"
 
 
 def recordings_dir(report: Path) -> Path:

@@ -7,7 +7,7 @@ import pytest
 
 from ofa.evaluate import (evaluate, markdown, recordings_dir, summarize, wants_recording, wilson_interval,
                           write_report)
-from shared.objects.scenes import COLLECT_SEED, EVAL_SEED
+from shared.objects.scenes import COLLECT_SEED, EVAL_SEED, make_scene
 
 
 @pytest.mark.parametrize("k, n, low, high", [
@@ -42,6 +42,16 @@ def test_summary_and_report_are_well_formed(tmp_path):
     assert json.loads((tmp_path / "r.json").read_text())["episodes"] == 4 and (tmp_path / "r.md").exists()
 
 
+def test_a_background_report_names_the_table_each_failure_saw():
+    scene = make_scene("grasp_cup", "background", 1001).to_json()
+    failed = [dict(r, scene=scene) for r in records()[:2]] + [records()[3]]   # the last from an older report
+    report = summarize(failed, policy="ckpt", task="grasp_cup", split="background", seed=1000, seconds=1.0)
+    rows = [line for line in markdown(report).splitlines() if line.startswith("| 1 |") or line.startswith("| 3 |")]
+    tint = ", ".join(f"{c:.2f}" for c in scene["table"]["rgba"][:3])
+    assert f"| {scene['table']['texture']}, tint ({tint}) |" in rows[0] and "| – | – |" in rows[1]
+    assert "table" not in markdown(summarize(records(), policy="ckpt", task="grasp_cup", split="in", seed=0))
+
+
 def test_only_the_chosen_episodes_get_a_recording():
     assert [wants_recording("failures", ok) for ok in (True, False)] == [False, True]
     assert [wants_recording("all", ok) for ok in (True, False)] == [True, True]
@@ -60,6 +70,7 @@ def test_a_tiny_seeded_eval_reports_and_records_its_episode(tmp_path):
     write_report(report, out)
     assert report["episodes"] == 1 and report["seed"] == EVAL_SEED != COLLECT_SEED and report["twin_revision"] >= 2
     (episode,) = report["records"]
+    assert episode["scene"] == make_scene("grasp_cup", "in", EVAL_SEED).to_json()   # the scene it faced
     assert episode["seed"] == EVAL_SEED and set(episode["stages"]) >= {"LOCATE", "POSE", "PLAN", "MOVE", "MANIPULATE"}
     assert 0 <= episode["pose_error_mm"] < 20    # the supervisor's reply carries perception's pose
     low, high = report["ci95"]
