@@ -12,8 +12,8 @@ import pytest
 from shared.geometry import invert_transform, make_transform, rotation_angle, rpy_to_matrix, transform_points
 from shared.robot import description as d
 from shared.robot.kinematics import IKOptions, robot_kinematics
-from shared.robot.urdf import URDF_PATH
 from shared.workcell import TABLE, WORK_AREA
+from tests.conftest import bullet_robot
 
 # RM65-B modified (Craig) DH from Realman's published table: a(i-1) m, alpha(i-1) deg, d(i) m,
 # offset deg (model angle = joint angle + offset).
@@ -81,13 +81,7 @@ def test_reach_is_610_mm_from_the_shoulder(kin):
 
 
 def test_pinocchio_and_pybullet_agree_on_every_link(kin):
-    p = pytest.importorskip("pybullet")
-    client = p.connect(p.DIRECT)
-    try:
-        body = p.loadURDF(str(URDF_PATH), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
-                          physicsClientId=client)
-        joints = [p.getJointInfo(body, i, physicsClientId=client)
-                  for i in range(p.getNumJoints(body, physicsClientId=client))]
+    with bullet_robot() as (p, client, body, joints):
         links = [info[12].decode() for info in joints]
         moving = {info[1].decode(): info[0] for info in joints if info[2] == p.JOINT_REVOLUTE}
         rng = np.random.default_rng(3)
@@ -105,8 +99,6 @@ def test_pinocchio_and_pybullet_agree_on_every_link(kin):
                 R_bullet = rpy_to_matrix(p.getEulerFromQuaternion(state[5]))
                 assert np.linalg.norm(np.subtract(state[4], T[:3, 3])) < 1e-3, name
                 assert rotation_angle(R_bullet, T[:3, :3]) < 0.01, name
-    finally:
-        p.disconnect(client)
 
 
 def test_coupled_joints_follow_their_actuator_in_pinocchio(kin):

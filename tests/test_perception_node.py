@@ -11,7 +11,7 @@ from ofa.bench.perception import SimRig, pose_errors
 from services.perception.node import PerceptionConfig, PerceptionNode
 from shared.errors import RemoteError
 from shared.geometry import transform_from_pose
-from shared.messages import RobotState
+from tests.conftest import robot_state_at
 from tests.test_bus import stream_until, wait_for
 
 
@@ -29,11 +29,6 @@ def node(make_bus):
     service.stop()
 
 
-def _robot_state(joints) -> RobotState:
-    return RobotState(stamp=0.0, tick=0, mode="idle", servo_done=0, position=np.asarray(joints, dtype=np.float64),
-                      velocity=np.zeros(len(joints)), wrist_poses=np.zeros((2, 7)), palm_poses=np.zeros((2, 7)))
-
-
 def test_node_answers_locate_and_pose_through_the_router(node, bus, captures):
     present, absent = captures
     keys = bus.keys
@@ -44,7 +39,7 @@ def test_node_answers_locate_and_pose_through_the_router(node, bus, captures):
     detections = []
     got = threading.Event()
     bus.subscribe(keys.perception_detection, lambda value, _key: (detections.append(value), got.set()))
-    assert stream_until(bus, [(keys.robot_state, _robot_state(present.joints)), (keys.camera("left"), present.frame)],
+    assert stream_until(bus, [(keys.robot_state, robot_state_at(present.joints)), (keys.camera("left"), present.frame)],
                          lambda: node.frames > 0 and node.health_details()["robot_state"])
 
     reply = bus.query(keys.perception_pose, {"object": "barcode scanner"}, timeout=20)

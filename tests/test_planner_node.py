@@ -10,9 +10,10 @@ from services.planner.config import PlannerConfig
 from services.planner.node import PlannerNode
 from services.sim.world import SimWorld
 from shared.errors import RemoteError
-from shared.messages import CameraFrame, JointTrajectory, RobotState
+from shared.messages import CameraFrame, JointTrajectory
 from shared.objects.scenes import make_scene
 from shared.robot import description as d
+from tests.conftest import robot_state_at
 from tests.test_bus import stream_until
 
 
@@ -37,11 +38,6 @@ def node(make_bus):
     service.stop()
 
 
-def _state(q) -> RobotState:
-    return RobotState(stamp=0.0, tick=0, mode="idle", servo_done=0, position=np.asarray(q, dtype=np.float64),
-                      velocity=np.zeros(len(q)), wrist_poses=np.zeros((2, 7)), palm_poses=np.zeros((2, 7)))
-
-
 def test_the_node_plans_through_the_router(node, bus, capture):
     scene, frame, q = capture
     keys = bus.keys
@@ -52,7 +48,7 @@ def test_the_node_plans_through_the_router(node, bus, capture):
         bus.query(keys.planner_plan, request, timeout=20)
     assert error.value.code == "no_robot_state"
 
-    assert stream_until(bus, [(keys.robot_state, _state(q)), (keys.camera("left"), frame)],
+    assert stream_until(bus, [(keys.robot_state, robot_state_at(q)), (keys.camera("left"), frame)],
                         lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
 
     ranked = bus.query(keys.planner_pre_manipulation, request, timeout=20)
@@ -86,7 +82,7 @@ def test_the_node_plans_through_the_router(node, bus, capture):
 def test_bad_requests_get_clear_errors(node, bus, capture):
     scene, frame, q = capture
     keys = bus.keys
-    assert stream_until(bus, [(keys.robot_state, _state(q)), (keys.camera("left"), frame)],
+    assert stream_until(bus, [(keys.robot_state, robot_state_at(q)), (keys.camera("left"), frame)],
                         lambda: node.health_details()["frames"] > 0 and node.health_details()["robot_states"] > 0)
     cases = [
         (b'{"object": "cup", "position": [NaN, 0, 0.75]}', "bad_request", "finite"),

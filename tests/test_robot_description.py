@@ -17,6 +17,7 @@ import pytest
 from shared.robot import description as d
 from shared.robot import shapes
 from shared.robot.urdf import URDF_PATH, urdf_text
+from tests.conftest import bullet_robot
 
 
 @contextlib.contextmanager
@@ -253,15 +254,9 @@ def test_pybullet_loads_without_warnings():
 
 def test_no_two_links_touch_open_or_with_the_fingers_closed():
     """Self-collision clean: only parent and child links (which PyBullet skips) may touch."""
-    p = pytest.importorskip("pybullet")
     from shared.robot.kinematics import robot_kinematics
 
-    client = p.connect(p.DIRECT)
-    try:
-        body = p.loadURDF(str(URDF_PATH), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
-                          physicsClientId=client)
-        joints = [p.getJointInfo(body, i, physicsClientId=client)
-                  for i in range(p.getNumJoints(body, physicsClientId=client))]
+    with bullet_robot() as (p, client, body, joints):
         index = {info[1].decode(): info[0] for info in joints}
         adjacent = {(info[16], info[0]) for info in joints}
         links = range(-1, len(joints))
@@ -274,8 +269,6 @@ def test_no_two_links_touch_open_or_with_the_fingers_closed():
             touching = [(a, b) for a in links for b in links if a < b and (a, b) not in adjacent
                         and p.getClosestPoints(body, body, 0.0, a, b, physicsClientId=client)]
             assert not touching, [(joints[a][12], joints[b][12]) for a, b in touching]
-    finally:
-        p.disconnect(client)
 
 
 def test_rerun_loads_the_urdf_without_error(tmp_path: Path):
