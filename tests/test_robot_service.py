@@ -14,6 +14,7 @@ from services.policy.node import align_to_camera
 from shared.errors import RemoteError
 from shared.geometry import pose_from_transform
 from shared.messages import CameraFrame, JointState, JointTrajectory, RobotState, ServoTarget
+from shared.objects.scenes import make_scene
 from shared.observer import Observer
 from shared.robot import description as d
 from shared.robot.kinematics import robot_kinematics
@@ -257,6 +258,16 @@ def test_sim_publishes_camera_frames_with_intrinsics_and_extrinsics(runtime, bus
     kin = robot_kinematics()
     np.testing.assert_allclose(f.T_world_camera, kin.frame_pose(d.initial_configuration(), d.HEAD_CAMERA_LEFT), atol=1e-4)
     assert 0.3 < np.median(f.depth[f.depth > 0]) < 3.0
+
+
+def test_sim_reset_takes_a_table_look_and_refuses_a_bad_one_keeping_its_scene(runtime, bus):
+    blue = {"texture": "checker", "rgba": [0.6, 0.7, 0.98, 1.0]}
+    scene = bus.query(bus.keys.sim_reset, {"task": "grasp_cup", "seed": 2, "table": blue})["scene"]
+    assert scene["table"] == blue and scene["objects"] == make_scene("grasp_cup", "in", 2).to_json()["objects"]
+    with pytest.raises(RemoteError, match="bad table: table rgba must be 4") as err:
+        bus.query(bus.keys.sim_reset, {"task": "grasp_cup", "seed": 5, "table": {"texture": None, "rgba": [1, 1]}})
+    assert err.value.code == "bad_table"
+    assert bus.query(bus.keys.sim_scene)["scene"] == scene      # the refused reset changed nothing
 
 
 def flipped_wrist(q: np.ndarray, side: str) -> np.ndarray:

@@ -174,6 +174,29 @@ def test_explicit_placement_overrides_the_draw():
     assert moved.object(distractor).position[:2] == (0.8, 0.4)
 
 
+def test_a_fixed_table_look_changes_nothing_else_of_the_scene():
+    drawn = make_scene("grasp_cup", "background", 1001)
+    demo_table = make_scene("grasp_cup", "in", 0).table
+    same_scene = make_scene("grasp_cup", "background", 1001, table=demo_table.to_json())
+    assert same_scene.table == demo_table != drawn.table
+    assert (same_scene.objects, same_scene.lighting) == (drawn.objects, drawn.lighting)
+    striped = make_scene("grasp_cup", "in", 3, table={"texture": "stripes", "rgba": [0.2, 0.5, 0.9, 1.0]})
+    assert striped.table.texture_path.is_file() and Scene.from_json(striped.to_json()) == striped
+
+
+@pytest.mark.parametrize("table, message", [
+    ({"texture": "marble", "rgba": [1, 1, 1, 1]}, "unknown table texture 'marble'; textures: checker"),
+    ({"texture": None, "rgba": [1, 1, 1]}, "table rgba must be 4 finite numbers"),
+    ({"texture": None, "rgba": [1, float("nan"), 1, 1]}, "table rgba must be 4 finite numbers"),
+    ({"texture": None, "rgba": [1.5, 1, 1, 1]}, "must lie in 0…1"),
+    ({"rgba": [1, 1, 1, 1]}, "a table look is"),
+    ("wood", "a table look is"),
+])
+def test_table_look_validation(table, message):
+    with pytest.raises(ValueError, match=message):
+        make_scene("grasp_cup", "in", 0, table=table)
+
+
 @pytest.mark.parametrize("placement, message", [
     ({"spaceship": {"xy": [0.5, -0.2]}}, "unknown object 'spaceship'; known objects: cup"),
     ({"mug": {"xy": [0.5, -0.2]}}, r"not in this scene: \['cup'\]"),

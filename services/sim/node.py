@@ -28,7 +28,7 @@ from shared.bus import Request
 from shared.config import load_config
 from shared.errors import RequestError
 from shared.messages import CameraFrame, JointState, JointTargets
-from shared.objects.scenes import SPLITS, make_scene, tasks
+from shared.objects.scenes import SPLITS, TableLook, make_scene, tasks
 from shared.service import Service, main_for
 
 MAX_STEPS_PER_REQUEST = 240 * 120
@@ -245,8 +245,14 @@ class SimNode(Service):
             raise RequestError(f"unknown split {split!r}", code="unknown_split", known=list(SPLITS))
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise RequestError(f"seed must be an integer, got {seed!r}")
+        table = body.get("table")
+        if table is not None:
+            try:
+                TableLook.from_json(table)
+            except ValueError as exc:
+                raise RequestError(f"bad table: {exc}", code="bad_table") from exc
         try:
-            scene = make_scene(task, split, seed, body.get("placement"))
+            scene = make_scene(task, split, seed, body.get("placement"), table)
         except (ValueError, TypeError, KeyError) as exc:
             raise RequestError(f"bad placement: {exc}", code="bad_placement") from exc
         def reset():

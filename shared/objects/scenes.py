@@ -227,6 +227,23 @@ class TableLook:
     def texture_path(self) -> Path | None:
         return None if self.texture is None else TEXTURE_DIR / f"{self.texture}.png"
 
+    def to_json(self) -> dict:
+        return {"texture": self.texture, "rgba": list(self.rgba)}
+
+    @classmethod
+    def from_json(cls, data) -> "TableLook":
+        """{"texture": name or None, "rgba": [r, g, b, a]}, validated: a texture we ship, colours in 0…1."""
+        if not isinstance(data, dict) or set(data) != {"texture", "rgba"}:
+            raise ValueError(f"a table look is {{'texture': name or None, 'rgba': [r, g, b, a]}}, got {data!r}")
+        texture = data["texture"]
+        known = sorted(p.stem for p in TEXTURE_DIR.glob("*.png"))
+        if texture is not None and texture not in known:
+            raise ValueError(f"unknown table texture {texture!r}; textures: {', '.join(known)}")
+        rgba = _finite(data["rgba"], 4, "table rgba")
+        if not all(0.0 <= c <= 1.0 for c in rgba):
+            raise ValueError(f"table rgba must lie in 0…1, got {list(rgba)}")
+        return cls(texture, rgba)
+
 
 @dataclass(frozen=True)
 class Scene:
@@ -259,7 +276,7 @@ class Scene:
     def to_json(self) -> dict:
         return {"task": self.task, "split": self.split, "seed": self.seed,
                 "objects": [o.to_json() for o in self.objects],
-                "table": {"texture": self.table.texture, "rgba": list(self.table.rgba)},
+                "table": self.table.to_json(),
                 "lighting": self.lighting.to_json()}
 
     @classmethod
@@ -270,8 +287,7 @@ class Scene:
                                          _finite(o["position"], 3, "position"),
                                          _finite([o["yaw"]], 1, "yaw")[0])
                             for o in data["objects"])
-            table = TableLook(data["table"]["texture"],
-                              _finite(data["table"]["rgba"], 4, "table rgba"))
+            table = TableLook.from_json(data["table"])
             scene = cls(str(data["task"]), str(data["split"]), int(data["seed"]), objects,
                         table, Lighting.from_json(data["lighting"]))
         except (KeyError, TypeError) as error:
@@ -303,12 +319,13 @@ def scene_rng(task: str, split: str, seed: int) -> np.random.Generator:
 
 
 def make_scene(task: str, split: str = "in", seed: int = 0,
-               placement: dict | None = None) -> Scene:
+               placement: dict | None = None, table: dict | None = None) -> Scene:
     """Draw the scene of `task` for `split` and `seed`.
 
     `placement` fixes objects instead of drawing them: {"cup": {"xy": [x, y], "yaw": a}} (yaw
     in rad, optional: drawn if absent); names may be aliases and must name objects of the
-    scene. Raises ValueError for an unknown task, split or object, a non-finite or off-table
+    scene. `table` fixes the table's look ({"texture": name or None, "rgba": [r, g, b, a]}) and
+    leaves the rest of the scene as the seed draws it: the same scene on another table. Raises ValueError for an unknown task, split or object, a non-finite or off-table
     pose, or objects that overlap.
     """
     spec = task_spec(task)
@@ -320,7 +337,8 @@ def make_scene(task: str, split: str = "in", seed: int = 0,
     catalog = load_catalog()
     rng = scene_rng(task, split, int(seed))
     fixed = _parse_placement(placement or {}, catalog)
-    table, lighting = _draw_look(split, rules, catalog, rng)  # first: placements keep the look
+    drawn_table, lighting = _draw_look(split, rules, catalog, rng)  # first: placements keep the look
+    table = drawn_table if table is None else TableLook.from_json(table)
 
     distractors = []
     if split == "background":
