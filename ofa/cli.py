@@ -325,13 +325,23 @@ def cmd_train(args) -> int:
 def cmd_eval(args) -> int:
     from ofa.evaluate import evaluate, markdown, recordings_dir, write_report
     from shared.log import setup_logging
-    from shared.objects.scenes import EVAL_SEED
+    from services.policy.checkpoint import read_checkpoint
+    from shared.errors import OfaError
+    from shared.objects.scenes import EVAL_SEED, TableLook, task_spec
 
     setup_logging("eval", level="WARNING")
+    try:   # bad arguments are one clear line, before the runtime comes up
+        task_spec(args.task)
+        read_checkpoint(args.policy, weights=False)
+        if args.table is not None:
+            TableLook.from_json(args.table)
+    except (ValueError, OfaError) as exc:
+        print(f"ofa eval: {exc}", file=sys.stderr, flush=True)
+        return EXIT_USAGE
     out = Path(args.out) if args.out else Path(args.runs) / f"eval-{args.task}-{args.split}"
     seed = EVAL_SEED if args.seed is None else args.seed
     report = evaluate(Path(args.policy), args.task, args.split, args.episodes, seed, Path(args.runs),
-                      selector=args.selector, recordings=recordings_dir(out), record=args.record)
+                      selector=args.selector, recordings=recordings_dir(out), record=args.record, table=args.table)
     write_report(report, out)
     print(json.dumps({k: v for k, v in report.items() if k != "records"}, indent=2) if args.json else markdown(report))
     print(f"report: {out.with_suffix('.md')} and {out.with_suffix('.json')}", file=sys.stderr)
@@ -462,6 +472,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="first scene seed (default: the evaluation seeds, apart from those demonstrations use)")
     p.add_argument("--selector", choices=["chunk", "ensemble"], default=None, help="action selection (default: the service's)")
     p.add_argument("--out", default=None, help="report path without suffix (default runs/eval-TASK-SPLIT)")
+    p.add_argument("--table", type=json_argument, default=None, metavar="JSON",
+                   help='one table look for every episode, e.g. \'{"texture": null, "rgba": [0.78, 0.66, 0.5, 1]}\' '
+                        "(the same scenes on another table)")
     p.add_argument("--record", choices=["failures", "all", "none"], default="failures",
                    help="which episodes get a Rerun recording, in OUT-recordings/ (default: the failed ones)")
     p.add_argument("--runs", default="runs")
@@ -499,6 +512,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="first seed (pipeline: offset from the evaluation scene seeds)")
     p.set_defaults(func=cmd_bench)
     return parser
+
+
+def json_argument(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON ({exc.msg} at character {exc.pos}): {text!r}") from None
 
 
 def main(argv=None) -> int:

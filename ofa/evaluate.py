@@ -26,7 +26,7 @@ from tqdm import tqdm
 from deploy.graph import GRAPH
 from deploy.launcher import Launcher, LaunchOptions, free_port
 from shared.errors import OfaError
-from shared.objects.scenes import EVAL_SEED, task_spec
+from shared.objects.scenes import EVAL_SEED, TableLook, task_spec
 from shared.success import SuccessDetector
 
 log = logging.getLogger("ofa.eval")
@@ -87,12 +87,18 @@ def wants_recording(record: str, success: bool) -> bool:
 
 def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, seed: int = EVAL_SEED,
              runs_root: Path = Path("runs"), progress: bool = True, selector: str | None = None,
-             recordings: Path | None = None, record: str = "failures") -> dict:
+             recordings: Path | None = None, record: str = "failures", table: dict | None = None) -> dict:
     """``recordings``: the folder for the episodes' Rerun recordings (None: none are written);
-    ``record``: which episodes get one (failures, all, none)."""
+    ``record``: which episodes get one (failures, all, none); ``table``: a table look every episode
+    gets instead of its split's (``sim/reset``'s), the rest of each scene as its seed draws it."""
     from ofa.episode_recording import EpisodeRecorder
 
-    task_spec(task)
+    from services.policy.checkpoint import read_checkpoint
+
+    task_spec(task)                    # bad arguments fail here, before the runtime comes up
+    read_checkpoint(policy, weights=False)
+    if table is not None:
+        TableLook.from_json(table)
     if record not in RECORD_CHOICES:
         raise ValueError(f"record must be one of {', '.join(RECORD_CHOICES)}, got {record!r}")
     env = {"OFA_SIM_MODE": "lockstep", "OFA_SIM_CAMERAS": '["left"]', "OFA_POLICY_CHECKPOINT": str(Path(policy).resolve())}
@@ -108,7 +114,7 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
         twin = bus.query(bus.keys.sim_scene, timeout=30).get("twin_revision")
         recorder = EpisodeRecorder(bus) if recordings is not None and record != "none" else None
         for i in tqdm(range(episodes), desc=f"eval {task}/{split}", unit="ep", disable=not progress):
-            episode = run_episode(bus, policy, task, split, seed + i, recorder, recordings, record)
+            episode = run_episode(bus, policy, task, split, seed + i, recorder, recordings, record, table)
             records.append(episode)
             tqdm.write(f"  seed {episode['seed']}: {'success' if episode['success'] else 'FAILED'} "
                        f"(lifted at most {episode['peak_height'] * 100:.1f} cm, held at most "
@@ -117,14 +123,15 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
     finally:
         launcher.down()
     return summarize(records, policy=str(policy), task=task, split=split, seed=seed, twin_revision=twin,
-                     seconds=time.monotonic() - t0)
+                     seconds=time.monotonic() - t0, **({"table": table} if table is not None else {}))
 
 
 def run_episode(bus, policy, task: str, split: str, seed: int, recorder=None, recordings: Path | None = None,
-                record: str = "failures") -> dict:
+                record: str = "failures", table: dict | None = None) -> dict:
     """One seeded episode: reset, the task through the supervisor, scored on the ground truth;
     recorded into ``recordings`` when ``record`` asks for it."""
-    scene = bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": seed}, timeout=30)["scene"]
+    reset = {"task": task, "split": split, "seed": seed, **({"table": table} if table is not None else {})}
+    scene = bus.query(bus.keys.sim_reset, reset, timeout=30)["scene"]
     bus.query(bus.keys.robot_hold, {}, timeout=10)
     started = time.monotonic()
     if recorder is not None:
@@ -185,7 +192,9 @@ def markdown(report: dict) -> str:
     low, high = report["ci95"]
     lines = [f"# ofa eval: {report['task']} ({report['split']} split)", "",
              f"policy `{report['policy']}`, {report['episodes']} episodes from seed {report['seed']}, lockstep sim "
-             f"(twin revision {report.get('twin_revision') or '1 or unrecorded'})", "",
+             f"(twin revision {report.get('twin_revision') or '1 or unrecorded'})"
+             + (f"; every episode on one table: {table_look({'table': report['table']})}" if report.get("table") else ""),
+             "",
              f"**success {report['successes']}/{report['episodes']} = {100 * report['success_rate']:.0f} %** "
              f"(95 % CI {100 * low:.0f}–{100 * high:.0f} %); supervisor's verdict agrees with ground truth in "
              f"{100 * (report['verify_agreement'] or 0):.0f} % of episodes", ""]
@@ -198,7 +207,7 @@ def markdown(report: dict) -> str:
     lines += [f"| {s} | {ms:.0f} |" for s, ms in report["stage_ms_median"].items() if ms is not None]
     failed = [r for r in report["records"] if not r["success"]]
     if failed:
-        looks = report["split"] == "background"   # only there does the table change from episode to episode
+        looks = report["split"] == "background" and not report.get("table")   # else one table throughout
         lines += ["", "| failed seed | stage | why | pose error (mm) |" + (" table |" if looks else "")
                   + " Rerun recording |", "|---|---|---|---|" + ("---|" if looks else "") + "---|"]
         lines += [f"| {r['seed']} | {r['failed_stage']} | {(r.get('error') or '').replace('|', '/')} | "

@@ -58,6 +58,20 @@ def test_task_without_a_router_is_a_clear_error():
     assert out.returncode == 3 and "cannot reach the router" in out.stderr
 
 
+@pytest.mark.parametrize("args, message", [
+    (["--task", "grasp_mars"], "ofa eval: unknown task 'grasp_mars'; tasks: grasp_cup"),
+    (["--policy", "no/such/checkpoint"], "ofa eval: no policy checkpoint at no/such/checkpoint (missing config.json)"),
+    (["--table", '{"texture": "marble", "rgba": [1, 1, 1, 1]}'], "ofa eval: unknown table texture 'marble'"),
+    (["--table", "{oops"], "argument --table: not JSON"),
+])
+def test_eval_refuses_bad_arguments_before_the_runtime_comes_up(tmp_path, args, message):
+    base = {"--policy": "services/policy/checkpoints/grasp_cup_ofa", "--task": "grasp_cup"}
+    base.update(dict(zip(args[::2], args[1::2])))
+    out = ofa("eval", *[x for kv in base.items() for x in kv], "--runs", str(tmp_path / "runs"), timeout=60)
+    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "runs").exists()      # nothing was started
+
+
 def test_up_detach_status_down(tmp_path):
     ports = [str(free_port()) for _ in range(3)]
     runs = str(tmp_path / "runs")

@@ -65,12 +65,14 @@ def test_a_tiny_seeded_eval_reports_and_records_its_episode(tmp_path):
     from services.policy.node import SHIPPED_CHECKPOINT
 
     out = tmp_path / "report"
+    wood = {"texture": "wood", "rgba": [0.78, 0.66, 0.5, 1.0]}   # the same scene on another table
     report = evaluate(SHIPPED_CHECKPOINT, "grasp_cup", "in", episodes=1, runs_root=tmp_path / "runs",
-                      progress=False, recordings=recordings_dir(out), record="all")
+                      progress=False, recordings=recordings_dir(out), record="all", table=wood)
     write_report(report, out)
     assert report["episodes"] == 1 and report["seed"] == EVAL_SEED != COLLECT_SEED and report["twin_revision"] >= 2
     (episode,) = report["records"]
-    assert episode["scene"] == make_scene("grasp_cup", "in", EVAL_SEED).to_json()   # the scene it faced
+    assert episode["scene"] == make_scene("grasp_cup", "in", EVAL_SEED, table=wood).to_json()   # the scene it faced
+    assert report["table"] == wood and "every episode on one table: wood" in markdown(report)
     assert episode["seed"] == EVAL_SEED and set(episode["stages"]) >= {"LOCATE", "POSE", "PLAN", "MOVE", "MANIPULATE"}
     assert 0 <= episode["pose_error_mm"] < 20    # the supervisor's reply carries perception's pose
     low, high = report["ci95"]
