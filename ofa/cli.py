@@ -323,18 +323,14 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from ofa.evaluate import evaluate, markdown, recordings_dir, write_report
-    from shared.log import setup_logging
-    from services.policy.checkpoint import read_checkpoint
+    from ofa.evaluate import check_arguments, evaluate, markdown, recordings_dir, write_report
     from shared.errors import OfaError
-    from shared.objects.scenes import EVAL_SEED, TableLook, task_spec
+    from shared.log import setup_logging
+    from shared.objects.scenes import EVAL_SEED
 
     setup_logging("eval", level="WARNING")
     try:   # bad arguments are one clear line, before the runtime comes up
-        task_spec(args.task)
-        read_checkpoint(args.policy, weights=False)
-        if args.table is not None:
-            TableLook.from_json(args.table)
+        check_arguments(Path(args.policy), args.task, args.table, args.record)
     except (ValueError, OfaError) as exc:
         print(f"ofa eval: {exc}", file=sys.stderr, flush=True)
         return EXIT_USAGE

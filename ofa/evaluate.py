@@ -93,14 +93,7 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
     gets instead of its split's (``sim/reset``'s), the rest of each scene as its seed draws it."""
     from ofa.episode_recording import EpisodeRecorder
 
-    from services.policy.checkpoint import read_checkpoint
-
-    task_spec(task)                    # bad arguments fail here, before the runtime comes up
-    read_checkpoint(policy, weights=False)
-    if table is not None:
-        TableLook.from_json(table)
-    if record not in RECORD_CHOICES:
-        raise ValueError(f"record must be one of {', '.join(RECORD_CHOICES)}, got {record!r}")
+    check_arguments(policy, task, table, record)
     env = {"OFA_SIM_MODE": "lockstep", "OFA_SIM_CAMERAS": '["left"]', "OFA_POLICY_CHECKPOINT": str(Path(policy).resolve())}
     if selector:
         env["OFA_POLICY_SELECTOR"] = selector
@@ -124,6 +117,19 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
         launcher.down()
     return summarize(records, policy=str(policy), task=task, split=split, seed=seed, twin_revision=twin,
                      seconds=time.monotonic() - t0, **({"table": table} if table is not None else {}))
+
+
+def check_arguments(policy: Path, task: str, table: dict | None = None, record: str = "failures") -> None:
+    """Raise ValueError (task, table, record) or CheckpointError (policy) for what would fail an
+    evaluation: before the runtime comes up, not 20 s later."""
+    from services.policy.checkpoint import read_checkpoint
+
+    task_spec(task)
+    read_checkpoint(policy, weights=False)
+    if table is not None:
+        TableLook.from_json(table)
+    if record not in RECORD_CHOICES:
+        raise ValueError(f"record must be one of {', '.join(RECORD_CHOICES)}, got {record!r}")
 
 
 def run_episode(bus, policy, task: str, split: str, seed: int, recorder=None, recordings: Path | None = None,
@@ -193,7 +199,7 @@ def markdown(report: dict) -> str:
     lines = [f"# ofa eval: {report['task']} ({report['split']} split)", "",
              f"policy `{report['policy']}`, {report['episodes']} episodes from seed {report['seed']}, lockstep sim "
              f"(twin revision {report.get('twin_revision') or '1 or unrecorded'})"
-             + (f"; every episode on one table: {table_look({'table': report['table']})}" if report.get("table") else ""),
+             + (f"; every episode on one table: {table_look(report['table'])}" if report.get("table") else ""),
              "",
              f"**success {report['successes']}/{report['episodes']} = {100 * report['success_rate']:.0f} %** "
              f"(95 % CI {100 * low:.0f}–{100 * high:.0f} %); supervisor's verdict agrees with ground truth in "
@@ -212,17 +218,16 @@ def markdown(report: dict) -> str:
                   + " Rerun recording |", "|---|---|---|---|" + ("---|" if looks else "") + "---|"]
         lines += [f"| {r['seed']} | {r['failed_stage']} | {(r.get('error') or '').replace('|', '/')} | "
                   f"{r['pose_error_mm'] if r.get('pose_error_mm') is not None else '–'} | "
-                  + (f"{table_look(r.get('scene'))} | " if looks else "")
+                  + (f"{table_look((r.get('scene') or {}).get('table'))} | " if looks else "")
                   + f"{'`' + r['recording'] + '`' if r.get('recording') else '–'} |" for r in failed]
     return "\n".join(lines) + "\n"
 
 
-def table_look(scene: dict | None) -> str:
-    """The table an episode saw, e.g. ``stripes, tint (0.97, 0.88, 0.89)``; – for reports from before scenes
-    were recorded."""
-    if not scene:
+def table_look(table: dict | None) -> str:
+    """A table look in words, e.g. ``stripes, tint (0.97, 0.88, 0.89)``; – for none (reports from
+    before the scene was recorded)."""
+    if not table:
         return "–"
-    table = scene["table"]
     return f"{table['texture'] or 'plain'}, tint ({', '.join(f'{c:.2f}' for c in table['rgba'][:3])})"
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from ofa.evaluate import (evaluate, markdown, recordings_dir, summarize, wants_recording, wilson_interval,
                           write_report)
-from shared.objects.scenes import COLLECT_SEED, EVAL_SEED, make_scene
+from shared.objects.scenes import COLLECT_SEED, EVAL_SEED, TableLook, make_scene
 
 
 @pytest.mark.parametrize("k, n, low, high", [
@@ -71,7 +71,7 @@ def test_a_tiny_seeded_eval_reports_and_records_its_episode(tmp_path):
     write_report(report, out)
     assert report["episodes"] == 1 and report["seed"] == EVAL_SEED != COLLECT_SEED and report["twin_revision"] >= 2
     (episode,) = report["records"]
-    assert episode["scene"] == make_scene("grasp_cup", "in", EVAL_SEED, table=wood).to_json()   # the scene it faced
+    assert episode["scene"] == make_scene("grasp_cup", "in", EVAL_SEED, table=TableLook.from_json(wood)).to_json()   # the scene it faced
     assert report["table"] == wood and "every episode on one table: wood" in markdown(report)
     assert episode["seed"] == EVAL_SEED and set(episode["stages"]) >= {"LOCATE", "POSE", "PLAN", "MOVE", "MANIPULATE"}
     assert 0 <= episode["pose_error_mm"] < 20    # the supervisor's reply carries perception's pose

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from shared.objects.catalog import load_catalog
-from shared.objects.scenes import (SPLITS, TABLE_RECT, WORK_RECT, Scene, footprint, make_scene,
+from shared.objects.scenes import (SPLITS, TABLE_RECT, WORK_RECT, Scene, TableLook, footprint, make_scene,
                                    task_for_instruction, task_spec, tasks)
 
 CATALOG = load_catalog()
@@ -177,10 +177,10 @@ def test_explicit_placement_overrides_the_draw():
 def test_a_fixed_table_look_changes_nothing_else_of_the_scene():
     drawn = make_scene("grasp_cup", "background", 1001)
     demo_table = make_scene("grasp_cup", "in", 0).table
-    same_scene = make_scene("grasp_cup", "background", 1001, table=demo_table.to_json())
+    same_scene = make_scene("grasp_cup", "background", 1001, table=demo_table)
     assert same_scene.table == demo_table != drawn.table
     assert (same_scene.objects, same_scene.lighting) == (drawn.objects, drawn.lighting)
-    striped = make_scene("grasp_cup", "in", 3, table={"texture": "stripes", "rgba": [0.2, 0.5, 0.9, 1.0]})
+    striped = make_scene("grasp_cup", "in", 3, table=TableLook("stripes", (0.2, 0.5, 0.9, 1.0)))
     assert striped.table.texture_path.is_file() and Scene.from_json(striped.to_json()) == striped
 
 
@@ -194,7 +194,7 @@ def test_a_fixed_table_look_changes_nothing_else_of_the_scene():
 ])
 def test_table_look_validation(table, message):
     with pytest.raises(ValueError, match=message):
-        make_scene("grasp_cup", "in", 0, table=table)
+        TableLook.from_json(table)
 
 
 @pytest.mark.parametrize("placement, message", [

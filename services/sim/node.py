@@ -245,12 +245,10 @@ class SimNode(Service):
             raise RequestError(f"unknown split {split!r}", code="unknown_split", known=list(SPLITS))
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise RequestError(f"seed must be an integer, got {seed!r}")
-        table = body.get("table")
-        if table is not None:
-            try:
-                TableLook.from_json(table)
-            except ValueError as exc:
-                raise RequestError(f"bad table: {exc}", code="bad_table") from exc
+        try:
+            table = None if body.get("table") is None else TableLook.from_json(body["table"])
+        except ValueError as exc:
+            raise RequestError(f"bad table: {exc}", code="bad_table") from exc
         try:
             scene = make_scene(task, split, seed, body.get("placement"), table)
         except (ValueError, TypeError, KeyError) as exc:

@@ -319,14 +319,14 @@ def scene_rng(task: str, split: str, seed: int) -> np.random.Generator:
 
 
 def make_scene(task: str, split: str = "in", seed: int = 0,
-               placement: dict | None = None, table: dict | None = None) -> Scene:
+               placement: dict | None = None, table: TableLook | None = None) -> Scene:
     """Draw the scene of `task` for `split` and `seed`.
 
     `placement` fixes objects instead of drawing them: {"cup": {"xy": [x, y], "yaw": a}} (yaw
     in rad, optional: drawn if absent); names may be aliases and must name objects of the
-    scene. `table` fixes the table's look ({"texture": name or None, "rgba": [r, g, b, a]}) and
-    leaves the rest of the scene as the seed draws it: the same scene on another table. Raises ValueError for an unknown task, split or object, a non-finite or off-table
-    pose, or objects that overlap.
+    scene. `table` fixes the table's look and leaves the rest of the scene as the seed draws it:
+    the same scene on another table. Raises ValueError for an unknown task, split or object, a
+    non-finite or off-table pose, or objects that overlap.
     """
     spec = task_spec(task)
     if split not in SPLITS:
@@ -338,7 +338,7 @@ def make_scene(task: str, split: str = "in", seed: int = 0,
     rng = scene_rng(task, split, int(seed))
     fixed = _parse_placement(placement or {}, catalog)
     drawn_table, lighting = _draw_look(split, rules, catalog, rng)  # first: placements keep the look
-    table = drawn_table if table is None else TableLook.from_json(table)
+    table = drawn_table if table is None else table
 
     distractors = []
     if split == "background":
