@@ -29,6 +29,17 @@ from shared.service import stop_on_signals
 
 log = logging.getLogger("ofa.launcher")
 
+
+def point_link(link: Path, target: str) -> None:
+    """Point the symlink ``link`` at ``target`` atomically.
+
+    A fresh link under a unique name is renamed over the old one, so two runtimes starting in
+    the same second (two experiments side by side) cannot race between unlink and create.
+    """
+    tmp = link.with_name(f".{link.name}.{os.getpid()}.{threading.get_ident()}")
+    tmp.symlink_to(target)
+    os.replace(tmp, link)
+
 DEPLOY_DIR = Path(__file__).resolve().parent
 ROUTER_ACL_CONFIG = DEPLOY_DIR / "zenoh" / "router.json5"
 STOP_GRACE_S = 5.0
@@ -210,10 +221,7 @@ class Launcher:
     def up(self) -> None:
         """Start everything in dependency order and wait until each is healthy."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        link = self.options.runs_root / "current"
-        if link.is_symlink() or link.exists():
-            link.unlink()
-        link.symlink_to(self.options.run_id)
+        point_link(self.options.runs_root / "current", self.options.run_id)
         self.write_state()
         try:
             for spec in self.order:

@@ -8,13 +8,14 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
 import pytest
 
 from deploy.graph import ServiceSpec
-from deploy.launcher import Launcher, LaunchError, LaunchOptions, free_port, pid_alive
+from deploy.launcher import Launcher, LaunchError, LaunchOptions, free_port, pid_alive, point_link
 from tests.conftest import ROOT
 from tests.test_bus import wait_for
 
@@ -175,3 +176,28 @@ def test_a_zombie_is_not_alive():
     child.wait()
     assert not pid_alive(child.pid)
     assert pid_alive(os.getpid())
+
+
+def test_runtimes_starting_together_both_point_current_without_error(tmp_path):
+    # Two experiments side by side start their runtimes in the same second; "current" must end
+    # up pointing at one of them, and neither may fail on the other's half-made link.
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    link = tmp_path / "current"
+    errors = []
+
+    def repoint(target):
+        try:
+            for _ in range(300):
+                point_link(link, target)
+        except OSError as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=repoint, args=(t,)) for t in ("a", "b", "a", "b")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert link.resolve() in {(tmp_path / "a").resolve(), (tmp_path / "b").resolve()}
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
