@@ -29,17 +29,6 @@ from shared.service import stop_on_signals
 
 log = logging.getLogger("ofa.launcher")
 
-
-def point_link(link: Path, target: str) -> None:
-    """Point the symlink ``link`` at ``target`` atomically.
-
-    A fresh link under a unique name is renamed over the old one, so two runtimes starting in
-    the same second (two experiments side by side) cannot race between unlink and create.
-    """
-    tmp = link.with_name(f".{link.name}.{os.getpid()}.{threading.get_ident()}")
-    tmp.symlink_to(target)
-    os.replace(tmp, link)
-
 DEPLOY_DIR = Path(__file__).resolve().parent
 ROUTER_ACL_CONFIG = DEPLOY_DIR / "zenoh" / "router.json5"
 STOP_GRACE_S = 5.0
@@ -122,6 +111,17 @@ def rerun_cli() -> str:
         pass
     candidate = Path(sys.executable).with_name("rerun")
     return str(candidate) if candidate.exists() else "rerun"
+
+
+def point_link(link: Path, target: str) -> None:
+    """Point the symlink ``link`` at ``target`` atomically.
+
+    A fresh link under a unique name is renamed over the old one, so two runtimes starting in
+    the same second (two experiments side by side) cannot race between unlink and create.
+    """
+    tmp = link.with_name(f".{link.name}.{os.getpid()}.{threading.get_ident()}")
+    tmp.symlink_to(target)
+    os.replace(tmp, link)
 
 
 class Launcher:
