@@ -17,6 +17,7 @@ import time
 import uuid
 from pathlib import Path
 
+from services.policy.ablation import IMAGE_ABLATIONS
 from shared.exit_codes import EXIT_BUS, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 
@@ -27,11 +28,30 @@ def new_run_id() -> str:
 # ---------------------------------------------------------------- up / down / status
 
 
+def add_twin_arguments(parser) -> None:
+    """The twin's sensor and calibration flags (services/sim/revision.py)."""
+    from services.sim.revision import SENSORS
+
+    parser.add_argument("--sensor", choices=SENSORS, default=SENSORS[0],
+                        help="head camera: zed2 (stereo depth and RGB noise, default) or ideal (a perfect render)")
+    parser.add_argument("--exact-calibration", action="store_true",
+                        help="no calibration error (default: each scene draws a camera-pose and joint-zero error)")
+
+
+def twin_settings(args) -> dict:
+    return {"sensor": args.sensor, "calibration": "exact" if args.exact_calibration else "drawn"}
+
+
+def twin_env(args) -> dict:
+    settings = twin_settings(args)
+    return {"OFA_SIM_SENSOR": settings["sensor"], "OFA_SIM_CALIBRATION": settings["calibration"]}
+
+
 def launch_options(args):
     from deploy.launcher import LaunchOptions
     from shared.keys import robot_name
 
-    env = {}
+    env = twin_env(args)
     if args.mode:
         env["OFA_SIM_MODE"] = args.mode
     policies = policy_overrides(getattr(args, "policy", None))
@@ -391,14 +411,15 @@ def cmd_eval(args) -> int:
 
     setup_logging("eval", level="WARNING")
     try:   # bad arguments are one clear line, before the runtime comes up
-        check_arguments(Path(args.policy), args.task, args.table, args.record)
+        check_arguments(Path(args.policy), args.task, args.table, args.record, args.image_ablation)
     except (ValueError, OfaError) as exc:
         print(f"ofa eval: {exc}", file=sys.stderr, flush=True)
         return EXIT_USAGE
     out = Path(args.out) if args.out else Path(args.runs) / f"eval-{args.task}-{args.split}"
     seed = EVAL_SEED if args.seed is None else args.seed
     report = evaluate(Path(args.policy), args.task, args.split, args.episodes, seed, Path(args.runs),
-                      selector=args.selector, recordings=recordings_dir(out), record=args.record, table=args.table)
+                      selector=args.selector, recordings=recordings_dir(out), record=args.record, table=args.table,
+                      image_ablation=args.image_ablation, **twin_settings(args))
     write_report(report, out)
     print(json.dumps({k: v for k, v in report.items() if k != "records"}, indent=2) if args.json else markdown(report))
     print(f"report: {out.with_suffix('.md')} and {out.with_suffix('.json')}", file=sys.stderr)
@@ -464,6 +485,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["realtime", "lockstep"], default=None, help="sim time mode")
     p.add_argument("--policy", action="append", default=None, metavar="TASK=DIR",
                    help="the policy checkpoint of a task, over the shipped ones and $OFA_POLICIES (repeatable)")
+    add_twin_arguments(p)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("down", help="stop the runtime started by `ofa up`")
@@ -552,6 +574,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="which episodes get a Rerun recording, in OUT-recordings/ (default: the failed ones)")
     p.add_argument("--min-success", type=rate_argument, default=None, metavar="RATE",
                    help="exit 1 when the measured success rate (0..1) is below RATE")
+    p.add_argument("--image-ablation", choices=IMAGE_ABLATIONS, default="none",
+                   help="replace the images the policy sees: grey (constant), shuffle (another episode's); "
+                        "does the checkpoint use its image?")
+    add_twin_arguments(p)
     p.add_argument("--runs", default="runs")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)

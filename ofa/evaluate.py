@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from deploy.graph import EVALUATOR_IDENTITY, GRAPH
 from ofa.runtime import lockstep_runtime
+from services.policy.ablation import IMAGE_ABLATIONS
 from shared.errors import OfaError
 from shared.objects.scenes import EVAL_SEED, TableLook, task_spec
 from shared.success import SuccessDetector
@@ -83,6 +84,7 @@ class GroundTruthWatcher:
 
 
 RECORD_CHOICES = ("failures", "all", "none")
+IMAGES_SEEN = {"grey": "grey", "shuffle": "another episode's"}   # the policy's reply under each ablation
 
 
 def wants_recording(record: str, success: bool) -> bool:
@@ -91,14 +93,20 @@ def wants_recording(record: str, success: bool) -> bool:
 
 def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, seed: int = EVAL_SEED,
              runs_root: Path = Path("runs"), progress: bool = True, selector: str | None = None,
-             recordings: Path | None = None, record: str = "failures", table: dict | None = None) -> dict:
+             recordings: Path | None = None, record: str = "failures", table: dict | None = None,
+             image_ablation: str = "none", sensor: str = "zed2", calibration: str = "drawn") -> dict:
     """``recordings``: the folder for the episodes' Rerun recordings (None: none are written);
     ``record``: which episodes get one (failures, all, none); ``table``: a table look every episode
-    gets instead of its split's (``sim/reset``'s), the rest of each scene as its seed draws it."""
+    gets instead of its split's (``sim/reset``'s), the rest of each scene as its seed draws it;
+    ``image_ablation``: grey or shuffle replaces the images the policy sees (services/policy/ablation.py)
+    — shuffle first runs one unscored episode (seed ``seed + episodes``) to take images from;
+    ``sensor`` (zed2 | ideal) and ``calibration`` (drawn | exact): the twin's head camera and
+    calibration error (ideal and exact reproduce the revision-2 twin's perfect ones)."""
     from ofa.episode_recording import EpisodeRecorder
 
-    check_arguments(policy, task, table, record)
-    env = {"OFA_POLICY_CHECKPOINT": str(Path(policy).resolve())}
+    check_arguments(policy, task, table, record, image_ablation)
+    env = {"OFA_POLICY_CHECKPOINT": str(Path(policy).resolve()), "OFA_POLICY_IMAGE_ABLATION": image_ablation,
+           "OFA_SIM_SENSOR": sensor, "OFA_SIM_CALIBRATION": calibration}
     if selector:
         env["OFA_POLICY_SELECTOR"] = selector
     records, t0 = [], time.monotonic()
@@ -106,8 +114,15 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
         bus = launcher.bus
         twin = bus.query(bus.keys.sim_scene, timeout=30).get("twin_revision")
         recorder = EpisodeRecorder(bus) if recordings is not None and record != "none" else None
+        if image_ablation == "shuffle":   # the first run donates its images to the next
+            donor = run_episode(bus, policy, task, split, seed + episodes, table=table)
+            tqdm.write(f"  donor episode, seed {donor['seed']} (unscored): the shuffled images come from it, "
+                       "then from each episode before", file=sys.stderr)
         for i in tqdm(range(episodes), desc=f"eval {task}/{split}", unit="ep", disable=not progress):
             episode = run_episode(bus, policy, task, split, seed + i, recorder, recordings, record, table)
+            if image_ablation != "none" and episode["images"] not in (None, IMAGES_SEEN[image_ablation]):
+                raise RuntimeError(f"seed {episode['seed']}: the policy saw {episode['images']} images, "
+                                   f"not the {image_ablation} ablation's")
             records.append(episode)
             tqdm.write(f"  seed {episode['seed']}: {'success' if episode['success'] else 'FAILED'} "
                        f"(lifted at most {episode['peak_height'] * 100:.1f} cm, held at most "
@@ -115,12 +130,14 @@ def evaluate(policy: Path, task: str, split: str = "in", episodes: int = 20, see
                        + (f"; {episode['failed_stage']}: {episode['error']}" if not episode["success"] else "") + ")",
                        file=sys.stderr)   # stdout is the report's (ofa eval --json)
     return summarize(records, policy=str(policy), task=task, split=split, seed=seed, twin_revision=twin,
+                     image_ablation=image_ablation, sensor=sensor, calibration=calibration,
                      seconds=time.monotonic() - t0, **({"table": table} if table is not None else {}))
 
 
-def check_arguments(policy: Path, task: str, table: dict | None = None, record: str = "failures") -> None:
-    """Raise ValueError (task, table, record) or CheckpointError (policy) for what would fail an
-    evaluation: before the runtime comes up, not 20 s later."""
+def check_arguments(policy: Path, task: str, table: dict | None = None, record: str = "failures",
+                    image_ablation: str = "none") -> None:
+    """Raise ValueError (task, table, record, ablation) or CheckpointError (policy) for what would
+    fail an evaluation: before the runtime comes up, not 20 s later."""
     from services.policy.checkpoint import read_checkpoint
 
     task_spec(task)
@@ -129,6 +146,8 @@ def check_arguments(policy: Path, task: str, table: dict | None = None, record: 
         TableLook.from_json(table)
     if record not in RECORD_CHOICES:
         raise ValueError(f"record must be one of {', '.join(RECORD_CHOICES)}, got {record!r}")
+    if image_ablation not in IMAGE_ABLATIONS:
+        raise ValueError(f"image ablation must be one of {', '.join(IMAGE_ABLATIONS)}, got {image_ablation!r}")
 
 
 def run_episode(bus, policy, task: str, split: str, seed: int, recorder=None, recordings: Path | None = None,
@@ -168,6 +187,7 @@ def run_episode(bus, policy, task: str, split: str, seed: int, recorder=None, re
             "stages": {s["name"]: s["ms"] for s in result.get("stages", [])},
             "pose_error_mm": pose_error_mm,   # perception's position against the truth at rest
             "wall_s": round(time.monotonic() - started, 2), "recording": recording,
+            "images": (result.get("policy") or {}).get("images"),   # what the policy saw: camera or an ablation
             "scene": watcher.scene}   # what the episode faced: placements, table look, lighting
 
 
@@ -197,8 +217,11 @@ def markdown(report: dict) -> str:
     low, high = report["ci95"]
     lines = [f"# ofa eval: {report['task']} ({report['split']} split)", "",
              f"policy `{report['policy']}`, {report['episodes']} episodes from seed {report['seed']}, lockstep sim "
-             f"(twin revision {report.get('twin_revision') or '1 or unrecorded'})"
-             + (f"; every episode on one table: {table_look(report['table'])}" if report.get("table") else ""),
+             f"(twin revision {report.get('twin_revision') or '1 or unrecorded'}"
+             + (f", sensor {report['sensor']}, calibration {report['calibration']}" if "sensor" in report else "") + ")"
+             + (f"; every episode on one table: {table_look(report['table'])}" if report.get("table") else "")
+             + (f"; **image ablation: {report['image_ablation']}** (the policy's images replaced)"
+                if report.get("image_ablation", "none") != "none" else ""),
              "",
              f"**success {report['successes']}/{report['episodes']} = {100 * report['success_rate']:.0f} %** "
              f"(95 % CI {100 * low:.0f}–{100 * high:.0f} %); supervisor's verdict agrees with ground truth in "

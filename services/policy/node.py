@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 
+from services.policy.ablation import ImageAblation
 from services.policy.inference import Policy
 from services.policy.registry import (CHECKPOINTS_DIR, PolicyEntry, RegistryError, entries_json, no_policy_message,
                                       registry_from_environment, train_command)
@@ -145,6 +146,7 @@ class PolicyServiceConfig:
     ensemble_m: float = 0.01
     max_duration_s: float = 0.0      # 0: the policy's own (see run_duration_s)
     lockstep: str = "auto"           # auto (ask the sim) | on | off
+    image_ablation: str = "none"     # none | grey | shuffle: replace the images the model sees (ablation.py)
 
 
 class PolicyNode(Service):
@@ -160,6 +162,7 @@ class PolicyNode(Service):
         distinct = {id(p): p for p in self.policies.values()}
         self.policy: Policy | None = next(iter(distinct.values())) if len(distinct) == 1 else None
         self.task: str | None = None      # of the run in progress (or the last one)
+        self.ablation = ImageAblation(cfg.image_ablation)
         self.kinematics = RobotKinematics()
         self.observer = Observer(self.bus)
         self.lockstep = self._lockstep_mode()
@@ -206,7 +209,8 @@ class PolicyNode(Service):
         return {"policies": entries_json(self.registry), "task": task,
                 "method": policy.method if policy else None, "start": policy.start if policy else None,
                 "chunk_size": policy.chunk_size if policy else None, "fps": policy.fps if policy else None,
-                "checkpoint": str(checkpoint) if checkpoint else None, "lockstep": self.lockstep, "runs": self.runs}
+                "checkpoint": str(checkpoint) if checkpoint else None, "lockstep": self.lockstep, "runs": self.runs,
+                "image_ablation": self.ablation.kind}
 
     # ------------------------------------------------------------------ handlers
     def on_tasks(self, req: Request) -> dict:
@@ -288,8 +292,10 @@ class PolicyNode(Service):
                 wait_robot_time(self.observer, clock, msg.stamp + dt)
             self._log_action(action)
 
+        self.ablation.begin_run()
         result = run_closed_loop(self.policy, pre_manipulation, observe, send, self.kinematics, settings,
-                                 self.stop, on_chunk=self._publish_chunk, on_crop=self._log_crop)
+                                 self.stop, on_chunk=self._publish_chunk, on_crop=self._log_crop,
+                                 ablate=self.ablation.apply if self.ablation.kind != "none" else None)
         self.runs += 1
         if result.error:
             self.bus.query(self.keys.robot_hold, {}, timeout=5.0)
@@ -298,9 +304,15 @@ class PolicyNode(Service):
             raise RequestError(f"policy run stopped: {result.error}", code=code, task=self.task, **result.to_json())
         if result.stopped == "aborted":
             self.bus.query(self.keys.robot_hold, {}, timeout=5.0)
-        return {**result.to_json(), "task": self.task, "method": self.policy.method,
+        return {**result.to_json(), "task": self.task, "method": self.policy.method, "images": self._images_seen(),
                 "checkpoint": str(self.registry[self.task].checkpoint),
                 "duration_s": round(time.monotonic() - t_start, 3)}
+
+    def _images_seen(self) -> str:
+        """What the model saw in the last run: its camera's images, or an ablation's."""
+        if not self.ablation.ablated:
+            return "camera"
+        return {"grey": "grey", "shuffle": "another episode's"}[self.ablation.kind]
 
     def _take_hand_shape(self, state, shape: np.ndarray, clock: RunClock) -> None:
         """Bring the policy's hands to their pre-manipulation shape, the palms held at T_m."""

@@ -102,9 +102,11 @@ def hand_shaping(state, sides, hand_shape: np.ndarray, fps: float) -> tuple[np.n
 
 def run_closed_loop(policy: Policy, pre_manipulation: np.ndarray, observe: Callable, send: Callable,
                     kinematics, settings: RunSettings, stop: threading.Event,
-                    on_chunk: Callable | None = None, on_crop: Callable | None = None) -> RunResult:
+                    on_chunk: Callable | None = None, on_crop: Callable | None = None,
+                    ablate: Callable | None = None) -> RunResult:
     """``observe() -> (frame, state)``; ``send(action (2,13), step) -> None`` (returns once the
-    step is executed, or after one period in realtime); ``on_chunk(absolute (k,2,13))``.
+    step is executed, or after one period in realtime); ``on_chunk(absolute (k,2,13))``;
+    ``ablate(observation) -> observation``: what the model receives instead (an image ablation).
 
     An ``observe`` or ``send`` that raises :class:`SimReset` (the sim was reset under the run) or
     a ``TimeoutError`` (the robot or the camera went quiet) ends the run with that error."""
@@ -126,6 +128,8 @@ def run_closed_loop(policy: Policy, pre_manipulation: np.ndarray, observe: Calla
             t0 = time.perf_counter()
             obs = build_observation(cfg, frame.rgb, frame.K, frame.T_world_camera, state.position,
                                     state.palm_poses, pre_manipulation, kinematics)
+            if ablate is not None:
+                obs = ablate(obs)
             t1 = time.perf_counter()
             try:
                 chunk = policy.predict(obs)

@@ -7,3 +7,9 @@ TWIN_REVISIONS = {   # what changed, and the date it did
        "(the arms at 42 % of their speed)",
     2: "2026-12-21, each arm joint reaches its own published speed limit (3.14 and 3.93 rad/s)",
 }
+
+# The twin's head camera and calibration: revision 3 draws both per scene; the first two
+# revisions' perfect ones stay selectable (``--sensor ideal --exact-calibration``) to reproduce
+# and compare earlier results.
+SENSORS = ("zed2", "ideal")          # stereo depth with a ZED2's errors and RGB sensor noise | a perfect render
+CALIBRATIONS = ("drawn", "exact")    # per-scene camera-pose and joint-zero errors | none
