@@ -49,7 +49,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-from services.sim.revision import TWIN_REVISIONS
+from services.sim.revision import TWIN_REVISION, TWIN_REVISIONS
 from shared.exit_codes import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 from shared.objects.scenes import COLLECT_SEED, EVAL_SEED
 
@@ -59,7 +59,7 @@ DEFAULT_RESULTS_DIR = Path("docs/results")
 LEDGER_NAME = "cells.json"      # in the results folder: every cell measured so far, all experiments
 HAND_WRITTEN_MARKER = "<!-- hand-written below: ofa experiment rewrites the page above and keeps what follows -->"
 LEDGER_PROVENANCE = ("demos", "steps", "complete", "seed", "device", "torch", "threads", "train_seconds",
-                     "samples_per_second", "git_commit", "created")   # what the ledger keeps of a checkpoint
+                     "samples_per_second", "git_commit", "created", "twin_revision")   # what the ledger keeps of a checkpoint
 DEFAULT_EPISODES = 20           # evaluation episodes per cell (the paper ran 10)
 COLLECT_SPLIT = "in"            # demonstrations come from the collection area, as in the paper
 MISSING = "—"                   # a cell we have not run
@@ -75,9 +75,11 @@ class ExperimentError(Exception):
 
 @dataclass(frozen=True)
 class Column:
-    """One column of a paper table: a method trained on a number of demonstrations."""
+    """One column of a paper table: a method trained on a number of demonstrations, evaluated
+    with its own images or with an image ablation (``ofa eval --image-ablation``)."""
     method: str
     demos: int
+    ablation: str = "none"
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,7 @@ class Cell:
     method: str
     demos: int
     split: str
+    ablation: str = "none"      # an ablated cell evaluates the checkpoint of the plain one
 
     @property
     def checkpoint_name(self) -> str:
@@ -93,7 +96,7 @@ class Cell:
 
     @property
     def name(self) -> str:
-        return f"{self.checkpoint_name}-{self.split}"
+        return f"{self.checkpoint_name}-{self.split}" + (f"-{self.ablation}" if self.ablation != "none" else "")
 
 
 @dataclass(frozen=True)
@@ -107,7 +110,7 @@ class Experiment:
     @property
     def cells(self) -> list[Cell]:
         """Task by task, so that each dataset is built once and then used by all its cells."""
-        return [Cell(t, c.method, c.demos, self.split) for t in self.tasks for c in self.columns]
+        return [Cell(t, c.method, c.demos, self.split, c.ablation) for t in self.tasks for c in self.columns]
 
     @property
     def methods(self) -> list[str]:
@@ -132,6 +135,12 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
     Experiment("demos", "10 / 20 / 30 demonstrations, ACT vs OFA (paper Table 2)", "in",
                ("grasp_cup", "hold_scanner", "grasp_sanitizer"),
                tuple(Column(m, n) for n in (10, 20, 30) for m in ("act", "ofa"))),
+    # not in the paper: generalisation to an object instance no demonstration showed, and
+    # whether the policy uses its image at all (its images replaced by constant grey)
+    Experiment("instance", "a held-out object instance in the collection area, ACT vs OFA", "instance",
+               FIG4_TASKS, (Column("act", 30), Column("ofa", 30))),
+    Experiment("ablation", "OFA with its images and with constant grey images", "in",
+               TABLE1_TASKS, (Column("ofa", 30), Column("ofa", 30, "grey"))),
 )}
 
 
@@ -173,25 +182,32 @@ def dataset_size() -> int:
 
 @dataclass(frozen=True)
 class Artifacts:
-    """Where a cell's artifacts live under the root, and whether they are finished."""
+    """Where a cell's artifacts live under the root, and whether they are finished. From
+    revision 3 on each twin revision has a folder of its own (``<root>/rev3/…``): a dataset
+    recorded on another twin is not this twin's."""
     root: Path
+    revision: int = TWIN_REVISION
+
+    @property
+    def base(self) -> Path:
+        return self.root if self.revision <= 2 else self.root / f"rev{self.revision}"
 
     def dataset(self, task: str) -> Path:
-        return self.root / "datasets" / task
+        return self.base / "datasets" / task
 
     def checkpoint(self, cell: Cell) -> Path:
-        return self.root / "checkpoints" / cell.checkpoint_name
+        return self.base / "checkpoints" / cell.checkpoint_name
 
     def report(self, cell: Cell) -> Path:
         """The evaluation report without its suffix (``ofa.evaluate.write_report`` adds .json/.md)."""
-        return self.root / "evals" / cell.name
+        return self.base / "evals" / cell.name
 
     def report_json(self, cell: Cell) -> Path:
         return self.report(cell).parent / (cell.name + ".json")
 
     @property
     def runs(self) -> Path:
-        return self.root / "runs"
+        return self.base / "runs"
 
 
 def read_json(path: Path) -> dict | None:
@@ -242,7 +258,7 @@ class Stages:
     interrupted; the runner decides from the files whether it has to run at all."""
     collect: Callable[[str, int, Path, int], None]          # (task, episodes, out, first seed)
     train: Callable[[Path, str, int, Path, bool], None]     # (dataset, method, demos, out, resume)
-    evaluate: Callable[[Path, str, str, int, int, Path], None]  # (checkpoint, task, split, episodes, seed, report)
+    evaluate: Callable[..., None]   # (checkpoint, task, split, episodes, seed, report, image_ablation)
     dataset_episodes: Callable[[Path], int] = successful_episodes
 
 
@@ -277,10 +293,12 @@ def runtime_stages(runs_root: Path, train_steps: int | None = None, threads: int
         if rc != EXIT_OK:
             raise ExperimentError(f"ofa train {shlex.join(argv)} failed (exit {rc})")
 
-    def evaluate_stage(checkpoint: Path, task: str, split: str, episodes: int, seed: int, report: Path) -> None:
+    def evaluate_stage(checkpoint: Path, task: str, split: str, episodes: int, seed: int, report: Path,
+                       image_ablation: str = "none") -> None:
         from ofa.evaluate import evaluate, recordings_dir, write_report
 
-        write_report(evaluate(checkpoint, task, split, episodes, seed, runs_root, recordings=recordings_dir(report)), report)
+        write_report(evaluate(checkpoint, task, split, episodes, seed, runs_root, recordings=recordings_dir(report),
+                              image_ablation=image_ablation), report)
 
     return Stages(collect_stage, train_stage, evaluate_stage)
 
@@ -357,7 +375,7 @@ def run_experiment(exp: Experiment, stages: Stages, root: Path = DEFAULT_ROOT, e
 def measured_earlier(cell: Cell, artifacts: Artifacts, episodes: int, ledger: dict | None) -> dict | None:
     """The ledger's entry of a cell measured at this episode count by an earlier run, where this
     root has no report of its own (a report here is the newer measurement)."""
-    entry = (ledger or {}).get("cells", {}).get(cell.name)
+    entry = (ledger or {}).get("cells", {}).get(ledger_key(cell.name, artifacts.revision))
     if not entry or entry.get("episodes") != episodes:
         return None
     return None if report_status(artifacts.report_json(cell), episodes)[0] == "cached" else entry
@@ -414,7 +432,7 @@ def _ensure_report(cell: Cell, checkpoint: Path, episodes: int, stages: Stages, 
         progress.line(f"eval {cell.name}: cached ({detail})")
         return
     with progress.stage(f"eval {cell.name}", detail or f"{episodes} episodes from seed {EVAL_SEED}"):
-        stages.evaluate(checkpoint, cell.task, cell.split, episodes, EVAL_SEED, artifacts.report(cell))
+        stages.evaluate(checkpoint, cell.task, cell.split, episodes, EVAL_SEED, artifacts.report(cell), cell.ablation)
     if report_status(artifacts.report_json(cell), episodes)[0] != "cached":
         raise ExperimentError(f"the evaluation wrote no report at {artifacts.report_json(cell)}")
 
@@ -452,7 +470,9 @@ def load_paper_results(path: Path = PAPER_RESULTS_PATH) -> dict:
 
 def paper_value(paper: dict, experiment_name: str, task: str, column: Column) -> int | None:
     """The paper's success % for one cell of one experiment (None where it gives none)."""
-    table = paper["experiments"][experiment_name]
+    table = paper["experiments"].get(experiment_name)
+    if table is None:   # an experiment of ours, not the paper's
+        return None
     columns = [Column(c["method"], c["demos"]) for c in table["columns"]]
     row = table["rows"].get(task)
     return row[columns.index(column)] if row is not None and column in columns else None
@@ -467,14 +487,42 @@ class CellResult:
     seed: int | None
     failures_by_stage: dict
     twin_revision: int | None = None   # the sim's TWIN_REVISION; None: not recorded (revision 1)
+    earlier: "CellResult | None" = None  # the newest measurement on an older twin, beside this one
 
     @property
     def percent(self) -> float:
         return 100.0 * self.successes / self.episodes
 
+    @property
+    def revision(self) -> int:
+        return self.twin_revision or 1
+
     def text(self) -> str:
+        """E.g. ``85 % [64–95] n=20; rev 2: 95 %``, or ``95 % [76–99] n=20 (rev 2)`` for a cell
+        measured on an older twin only."""
         low, high = self.ci95
-        return f"{self.percent:.0f} % [{100 * low:.0f}–{100 * high:.0f}] n={self.episodes}"
+        text = f"{self.percent:.0f} % [{100 * low:.0f}–{100 * high:.0f}] n={self.episodes}"
+        if self.revision < TWIN_REVISION:
+            return f"{text} (rev {self.revision})"
+        if self.earlier is not None:
+            text += f"; rev {self.earlier.revision}: {self.earlier.percent:.0f} %"
+        return text
+
+
+def ledger_key(name: str, revision: int | None) -> str:
+    """A cell's or checkpoint's key in the ledger. From revision 3 on the key carries the twin's
+    revision, so that a measurement on a newer twin stands beside the older one, not over it."""
+    return name if (revision or 1) <= 2 else f"{name}@rev{revision}"
+
+
+def _ledger_entries(ledger_part: dict, name: str) -> dict[int, dict]:
+    """{revision: entry} of one cell or checkpoint in the ledger."""
+    out = {}
+    for key, entry in ledger_part.items():
+        base, _, rev = key.partition("@rev")
+        if base == name:
+            out[int(rev) if rev else (entry.get("twin_revision") or 1)] = entry
+    return out
 
 
 def read_results(exp: Experiment, root: Path = DEFAULT_ROOT, ledger: dict | None = None) -> dict[Cell, CellResult]:
@@ -487,12 +535,17 @@ def ledger_results(exp: Experiment, ledger: dict) -> dict[Cell, CellResult]:
     """The experiment's cells that the ledger holds a measurement of."""
     results = {}
     for cell in exp.cells:
-        entry = ledger["cells"].get(cell.name)
-        if entry and entry.get("episodes"):
-            results[cell] = CellResult(entry["successes"], entry["episodes"], tuple(entry["ci95"]),
-                                       entry.get("seed"), entry.get("failures_by_stage") or {},
-                                       entry.get("twin_revision"))
+        measured = [(rev, _cell_result(entry)) for rev, entry in sorted(_ledger_entries(ledger["cells"], cell.name).items())
+                    if entry.get("episodes")]
+        if measured:   # the newest twin's measurement, with the one before it beside it
+            newest = measured[-1][1]
+            results[cell] = replace(newest, earlier=measured[-2][1] if len(measured) > 1 else None)
     return results
+
+
+def _cell_result(entry: dict) -> CellResult:
+    return CellResult(entry["successes"], entry["episodes"], tuple(entry["ci95"]), entry.get("seed"),
+                      entry.get("failures_by_stage") or {}, entry.get("twin_revision"))
 
 
 def read_ledger(path: Path | None) -> dict:
@@ -510,19 +563,22 @@ def record_measurements(exp: Experiment, root: Path, ledger: dict) -> dict:
     for cell in exp.cells:
         report = read_json(artifacts.report_json(cell))
         if report and report.get("episodes"):
-            cells[cell.name] = {key: report.get(key) for key in
-                                ("successes", "episodes", "ci95", "seed", "failures_by_stage", "twin_revision")}
+            cells[ledger_key(cell.name, report.get("twin_revision"))] = {
+                key: report.get(key) for key in ("successes", "episodes", "ci95", "seed", "failures_by_stage",
+                                                 "twin_revision", "sensor", "calibration") if key in report}
         config = read_json(artifacts.checkpoint(cell) / "config.json")
         provenance = (config or {}).get("provenance", {})
         if config is not None and provenance.get("complete", True):   # a partial one is work, not a result
             # trained here: the root's artifacts do not travel between machines
-            checkpoints[cell.checkpoint_name] = {"machine": cpu_name(), **{
+            key = ledger_key(cell.checkpoint_name, provenance.get("twin_revision"))
+            checkpoints[key] = {"machine": cpu_name(), **{
                 key: provenance[key] for key in LEDGER_PROVENANCE if key in provenance}}
     return {"cells": dict(sorted(cells.items())), "checkpoints": dict(sorted(checkpoints.items()))}
 
 
 def column_label(paper: dict, column: Column, with_demos: bool) -> str:
     name = paper["method_names"].get(column.method, column.method)
+    name += f" ({column.ablation} images)" if column.ablation != "none" else ""
     return f"{name} {column.demos} demos" if with_demos else name
 
 
@@ -532,7 +588,7 @@ def results_rows(exp: Experiment, results: dict[Cell, CellResult], paper: dict) 
     for task in exp.tasks:
         row = [paper["task_names"].get(task, task)]
         for column in exp.columns:
-            ours = results.get(Cell(task, column.method, column.demos, exp.split))
+            ours = results.get(Cell(task, column.method, column.demos, exp.split, column.ablation))
             theirs = paper_value(paper, exp.name, task, column)
             row += [ours.text() if ours else MISSING, UNPUBLISHED if theirs is None else str(theirs)]
         rows.append(row)
@@ -589,15 +645,18 @@ def checkpoint_rows(exp: Experiment, ledger: dict) -> list[list[str]]:
     """Per built checkpoint: what trained it and how long (from its recorded provenance)."""
     rows = []
     for cell in {c.checkpoint_name: c for c in exp.cells}.values():
-        p = ledger["checkpoints"].get(cell.checkpoint_name)
-        if p is None:
-            continue
-        seconds = p.get("train_seconds")
-        rows.append([cell.checkpoint_name, str(p.get("demos", cell.demos)), str(p.get("steps", "?")),
-                     "yes" if p.get("complete", True) else "no (partial)", _training_device(p),
-                     str(p.get("threads", "?")), f"{seconds / 60:.1f} min" if seconds is not None else "?",
-                     p.get("machine", "?")])
+        for revision, p in sorted(_ledger_entries(ledger["checkpoints"], cell.checkpoint_name).items()):
+            rows.append(_checkpoint_row(cell, revision, p))
     return rows
+
+
+def _checkpoint_row(cell: Cell, revision: int, p: dict) -> list[str]:
+    seconds = p.get("train_seconds")
+    return [cell.checkpoint_name + (f" (rev {revision})" if revision > 2 else ""),
+            str(p.get("demos", cell.demos)), str(p.get("steps", "?")),
+            "yes" if p.get("complete", True) else "no (partial)", _training_device(p),
+            str(p.get("threads", "?")), f"{seconds / 60:.1f} min" if seconds is not None else "?",
+            p.get("machine", "?")]
 
 
 def _training_device(provenance: dict) -> str:
@@ -630,7 +689,9 @@ def results_markdown(exp: Experiment, ledger: dict, paper: dict, options: RunOpt
     """The results page of ``exp`` from the ledger (:func:`record_measurements` has put the run's
     own measurements in it)."""
     results = ledger_results(exp, ledger)
-    table = paper["experiments"][exp.name]
+    table = paper["experiments"].get(exp.name)
+    source = (f"Paper source: {table['source'].rstrip('.')}." if table else
+              "The paper has no such experiment: every paper column is n/a.")
     header = ["task"] + [f"{column_label(paper, c, exp.varies_demos)} {who}"
                          for c in exp.columns for who in ("ours", "paper")]
     eval_ns = sorted({r.episodes for r in results.values()})
@@ -642,7 +703,7 @@ def results_markdown(exp: Experiment, ledger: dict, paper: dict, options: RunOpt
              f"{len(results)} of {len(exp.cells)} cells measured.", ""]
     lines += _markdown_table(header, results_rows(exp, results, paper))
     lines += ["", f"![ours vs paper]({plot_name})", "",
-              f"Paper source: {table['source'].rstrip('.')}."] + [f"Note: {n}" for n in paper.get("notes", [])]
+              source] + [f"Note: {n}" for n in paper.get("notes", [])]
     lines += ["", "## How these numbers were made", "",
               f"- Command: `{options.command(exp)}` (re-running it skips what is built and resumes the rest).",
               "- Per cell it runs " + ", ".join(f"`{c}`" for c in stage_commands(exp, options)) + ".",
@@ -689,7 +750,7 @@ def plot_results(exp: Experiment, results: dict[Cell, CellResult], paper: dict, 
         color = colors[i % len(colors)]
         for t, task in enumerate(exp.tasks):
             x = t + (2 * i + 0.5) * width - 0.4
-            ours = results.get(Cell(task, column.method, column.demos, exp.split))
+            ours = results.get(Cell(task, column.method, column.demos, exp.split, column.ablation))
             if ours is None:
                 ax.text(x, 1.0, MISSING, ha="center", va="bottom", fontsize=7, color=color)
             else:

@@ -26,6 +26,7 @@ class StandIns:
         self.partial_before_interrupt = False
         self.failing_collect: set[str] = set()
         self.successes = successes
+        self.ablations: list[str] = []
 
     def stages(self) -> ex.Stages:
         return ex.Stages(self.collect, self.train, self.evaluate, self.dataset_episodes)
@@ -58,13 +59,16 @@ class StandIns:
             "complete": True, "steps": 100, "demos": demos, "device": "cuda:0", "torch": "2.x",
             "threads": 1, "train_seconds": 90.0}}))
 
-    def evaluate(self, checkpoint, task, split, episodes, seed, report: Path):
+    def evaluate(self, checkpoint, task, split, episodes, seed, report: Path, image_ablation="none"):
         self.calls["evaluate"] += 1
+        self.ablations.append(image_ablation)
         write_fake_report(report, min(self.successes, episodes), episodes, seed)
 
 
 def write_fake_report(report: Path, successes: int, episodes: int, seed: int = ex.EVAL_SEED,
-                      twin_revision: int | None = None) -> None:
+                      twin_revision: int | None = ex.TWIN_REVISION) -> None:
+    """An evaluation report as ``ofa eval`` writes it (``twin_revision=None``: one from before
+    revisions were recorded)."""
     report.parent.mkdir(parents=True, exist_ok=True)
     report.with_suffix(".json").write_text(json.dumps({
         "successes": successes, "episodes": episodes, "ci95": list(wilson_interval(successes, episodes)),
@@ -85,7 +89,8 @@ def recording(lines: list[str]) -> ex.Progress:
 
 def test_experiment_grids_are_the_papers():
     sizes = {name: len(e.cells) for name, e in ex.EXPERIMENTS.items()}
-    assert sizes == {"table1": 7 * 5, "position": 3 * 2, "background": 3 * 3, "demos": 3 * 6}
+    assert sizes == {"table1": 7 * 5, "position": 3 * 2, "background": 3 * 3, "demos": 3 * 6,
+                     "instance": 3 * 2, "ablation": 7 * 2}
     assert ex.EXPERIMENTS["table1"].methods == ["act", "ofa-no-rel-no-focus", "ofa-no-rel", "ofa-no-focus", "ofa"]
     assert ex.EXPERIMENTS["position"].tasks == ex.EXPERIMENTS["background"].tasks == (
         "grasp_cup", "hold_scanner", "catch_loopy")
@@ -93,7 +98,10 @@ def test_experiment_grids_are_the_papers():
     assert {c.demos for c in ex.EXPERIMENTS["demos"].columns} == {10, 20, 30}
     assert ex.EXPERIMENTS["demos"].tasks == ("grasp_cup", "hold_scanner", "grasp_sanitizer")
     assert {e.name: e.split for e in ex.EXPERIMENTS.values()} == {
-        "table1": "in", "position": "position", "background": "background", "demos": "in"}
+        "table1": "in", "position": "position", "background": "background", "demos": "in",
+        "instance": "instance", "ablation": "in"}
+    assert ex.EXPERIMENTS["instance"].tasks == ex.EXPERIMENTS["position"].tasks
+    assert [c.ablation for c in ex.EXPERIMENTS["ablation"].columns] == ["none", "grey"]
     for e in ex.EXPERIMENTS.values():
         assert len(set(e.cells)) == len(e.cells)
         assert set(e.tasks) <= set(known_tasks()) and set(e.methods) <= set(METHODS)
@@ -104,6 +112,9 @@ def test_experiment_grids_are_the_papers():
 def test_paper_table_has_exactly_the_grid_of_each_experiment():
     paper = ex.load_paper_results()
     for e in ex.EXPERIMENTS.values():
+        if e.name in ("instance", "ablation"):   # ours: the paper has neither
+            assert e.name not in paper["experiments"]
+            continue
         table = paper["experiments"][e.name]
         assert [ex.Column(c["method"], c["demos"]) for c in table["columns"]] == list(e.columns)
         assert tuple(table["rows"]) == e.tasks
@@ -316,7 +327,7 @@ def test_the_results_say_which_revision_of_the_twin_each_cell_ran_on(tmp_path):
     and the ones measured before revisions were recorded count as revision 1."""
     root, out = tmp_path / "experiments", tmp_path / "docs" / "results"
     write_fake_report(ex.Artifacts(root).report(ex.Cell("catch_loopy", "ofa", 30, "in")), 3, 4, twin_revision=2)
-    write_fake_report(ex.Artifacts(root).report(ex.Cell("grasp_cup", "ofa", 30, "in")), 2, 4)
+    write_fake_report(ex.Artifacts(root).report(ex.Cell("grasp_cup", "ofa", 30, "in")), 2, 4, twin_revision=None)
     md, _ = ex.write_results(ex.experiment("table1"), root, out)
     line = next(line for line in md.read_text().splitlines() if "twin's revision" in line)
     assert "revision 1: Grasp Cup OFA 30 demos; revision 2: Catch Loopy OFA 30 demos." in line
@@ -363,3 +374,13 @@ def test_cli_results_only_writes_the_results_from_existing_reports(tmp_path, cap
     text = (out / "position.md").read_text()
     assert "| Catch Loopy | 0 % [0–16] n=20 | 0 | — | n/a |" in text
     assert (out / "position.png").is_file()
+
+
+def test_an_ablated_cell_evaluates_the_plain_cells_checkpoint_with_its_images_replaced(tmp_path):
+    stand_ins = StandIns()
+    exp = ex.select(ex.experiment("ablation"), tasks=["grasp_cup"])
+    summary = ex.run_experiment(exp, stand_ins.stages(), tmp_path, episodes=4, progress=quiet())
+    assert [c.name for c in summary.evaluated] == ["grasp_cup-ofa-30-in", "grasp_cup-ofa-30-in-grey"]
+    assert stand_ins.calls["train"] == 1 and stand_ins.ablations == ["none", "grey"]
+    md, _ = ex.write_results(ex.experiment("ablation"), tmp_path, tmp_path / "results")
+    assert "OFA (grey images)" in md.read_text() and "The paper has no such experiment" in md.read_text()
