@@ -43,9 +43,14 @@ class SimConfig:
     mode: str = "realtime"          # realtime | lockstep
     physics_hz: int = PHYSICS_HZ
     camera_hz: float = float(CAMERA_HZ)
-    right_camera_every: int = 3     # the right camera renders every n-th camera tick (5 Hz): nothing
-                                    # in the pipeline reads it, and a stereo pair at CAMERA_HZ is more
-                                    # than a shared 2-core machine can render in real time
+    right_camera_every: int = 3     # the right camera is published every n-th camera tick (5 Hz):
+                                    # nothing in the pipeline reads it. With the ideal sensor it is
+                                    # rendered only then (a stereo pair at CAMERA_HZ is more than a
+                                    # shared 2-core machine renders in real time); the zed2 sensor
+                                    # renders it every tick (the left depth is matched against it)
+    sensor: str = "zed2"            # zed2 (stereo depth, sensor noise) | ideal (perfect render: twin revision <= 2)
+    calibration: str = "drawn"      # drawn (camera pose and joint zero offsets the pipeline does not know) | exact
+    physics: str = "drawn"          # drawn (object mass, friction, restitution per scene) | nominal (the catalog's)
     state_hz: float = float(CONTROL_HZ)   # the robot service's control rate: a new state every tick
     width: int = 640
     height: int = 360
@@ -123,7 +128,8 @@ class SimNode(Service):
     def run_world(self) -> None:
         cfg = self.config
         try:
-            world = SimWorld(cfg.physics_hz, (cfg.width, cfg.height), cfg.renderer)
+            world = SimWorld(cfg.physics_hz, (cfg.width, cfg.height), cfg.renderer, sensor=cfg.sensor,
+                             calibration=cfg.calibration, physics=cfg.physics)
             world.reset(make_scene(cfg.task, cfg.split, cfg.seed))
         except Exception as exc:
             self.world_ready.set_exception(exc)
@@ -203,10 +209,11 @@ class SimNode(Service):
 
     def publish_cameras(self) -> None:
         seq = self.world.tick // self.camera_every
-        for name, pub in self.camera_pubs.items():
-            if name == "right" and seq % max(1, self.config.right_camera_every):
-                continue
-            img = self.world.render_camera(name)
+        due = [name for name in self.camera_pubs
+               if not (name == "right" and seq % max(1, self.config.right_camera_every))]
+        images = self.world.render_cameras(due, seq)
+        for name in due:
+            pub, img = self.camera_pubs[name], images[name]
             frame = CameraFrame(name, seq, self.world.time, img.rgb, img.depth, img.K, img.T_world_camera)
             self.last_frames[name] = frame
             pub.put(frame)
@@ -301,13 +308,16 @@ class SimNode(Service):
         cfg, w = self.config, self.world
         return {"mode": cfg.mode, "twin_revision": TWIN_REVISION, "physics_hz": cfg.physics_hz, "camera_hz": cfg.camera_hz,
                 "cameras": cfg.cameras, "size": [cfg.width, cfg.height], "tick": w.tick, "time": w.time,
+                "sensor": w.sensor, "calibration": w.calibration_mode, "physics": w.physics_mode,
                 "task": w.scene.task, "split": w.scene.split, "seed": w.scene.seed, "resets": self.resets}
 
     def on_ground_truth(self, req: Request) -> dict:
-        """Where every object is now, and the scene as drawn (for scoring and the demonstrator)."""
+        """Where every object is now, the scene as drawn (for scoring and the demonstrator) and the
+        twin's variation of it (physics, calibration offsets, exposure: for analysis only)."""
         no_fields(req.value, "sim/ground_truth")
         return self.on_world(lambda: {"tick": self.world.tick, "time": self.world.time, "frame": "world",
-                                      "objects": self.world.object_poses(), "scene": self.world.scene.to_json()})
+                                      "objects": self.world.object_poses(), "scene": self.world.scene.to_json(),
+                                      "variation": self.world.variation()})
 
 
 if __name__ == "__main__":

@@ -22,9 +22,18 @@ from shared.workcell import TABLE
 TABLE_POSITION = ((TABLE.x_min + TABLE.x_max) / 2, (TABLE.y_min + TABLE.y_max) / 2, 0.0)
 
 
-def load_scene(client: int, scene: Scene,
-               textures: MutableMapping[Path, int] | None = None) -> dict[str, int]:
+# Bullet combines two bodies' restitution as their product: the table's 1 makes an object's own
+# restitution the one of its contact with the table (the robot's links and the floor keep 0).
+TABLE_RESTITUTION = 1.0
+
+
+def load_scene(client: int, scene: Scene, textures: MutableMapping[Path, int] | None = None,
+               dynamics: Mapping | None = None) -> dict[str, int]:
     """Load the table and the scene's objects; returns body ids by name ("table", objects).
+
+    ``dynamics`` (name -> services.sim.variation.ObjectDynamics) replaces the catalog's mass,
+    lateral friction and restitution of those objects (see :func:`apply_dynamics`); without it
+    the URDFs' (the catalog's) values hold.
 
     PyBullet cannot unload a texture: pass the same `textures` dict (path -> texture id) to
     every call in one physics world so that each file is loaded once, and a fresh one after
@@ -39,7 +48,23 @@ def load_scene(client: int, scene: Scene,
         bodies[obj.name] = p.loadURDF(str(catalog.get(obj.name).urdf_path), obj.position,
                                       obj.quat_xyzw, flags=p.URDF_USE_INERTIA_FROM_FILE,
                                       physicsClientId=client)  # places the link frame
+    if dynamics is not None:
+        apply_dynamics(client, bodies, dynamics)
     return bodies
+
+
+def apply_dynamics(client: int, bodies: Mapping[str, int], dynamics: Mapping) -> None:
+    """Set each named object's mass (its inertia scaled with it: same shape, same density
+    distribution), lateral friction and restitution; the table's restitution to
+    TABLE_RESTITUTION. Rolling and spinning friction and the compliance stay the URDF's."""
+    p.changeDynamics(bodies["table"], -1, restitution=TABLE_RESTITUTION, physicsClientId=client)
+    for name, dyn in dynamics.items():
+        body = bodies[name]
+        info = p.getDynamicsInfo(body, -1, physicsClientId=client)
+        scale = dyn.mass / info[0]
+        p.changeDynamics(body, -1, mass=dyn.mass, localInertiaDiagonal=[scale * i for i in info[2]],
+                         lateralFriction=dyn.lateral_friction, restitution=dyn.restitution,
+                         physicsClientId=client)
 
 
 def _dress_table(client: int, table: int, look: TableLook, textures: MutableMapping[Path, int]):

@@ -9,7 +9,16 @@ Joint control: every canonical joint (12 arm joints, 12 hand actuators) runs PyB
 position controller with its published effort and velocity limits. The 12 coupled hand joints
 follow their actuator through gear constraints solved with the contacts (the hand closes as
 one linkage, and a blocked finger stays coupled), their own motors switched off.
+
+Twin revision 3 (docs/sim.md): by default the head camera is a ZED2-like stereo sensor
+(``sensor="zed2"``: services/sim/sensor.py; ``"ideal"`` renders perfect images and depth), the
+robot carries a calibration error its published model does not know (``calibration="drawn"``:
+the camera renders from a true pose off the nominal one, the arm joints have zero offsets;
+``"exact"`` has none) and each object's mass, friction and restitution are drawn about the
+catalog's (``physics="drawn"``; ``"nominal"`` keeps the catalog's). All of it comes from the
+scene's seed (services/sim/variation.py).
 """
+
 
 from __future__ import annotations
 
@@ -17,12 +26,15 @@ import logging
 import pkgutil
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import pybullet as p
 import pybullet_data
 
-from services.sim import scene_loader
+from services.sim import scene_loader, sensor as zed
 from services.sim.camera import render
+from services.sim.variation import (CALIBRATION_MODES, EXACT, PHYSICS_MODES, draw_calibration, draw_physics,
+                                    frame_rng)
 from shared.config import PHYSICS_HZ
 from shared.objects.scenes import Scene
 from shared.robot import description as d
@@ -47,7 +59,16 @@ class CameraImage:
 
 class SimWorld:
     def __init__(self, physics_hz: int = PHYSICS_HZ, camera_size: tuple[int, int] = d.HEAD_CAMERA.default_size,
-                 renderer: str = "auto"):
+                 renderer: str = "auto", sensor: str = "zed2", calibration: str = "drawn",
+                 physics: str = "drawn"):
+        for value, allowed, what in ((sensor, zed.SENSORS, "sensor"), (calibration, CALIBRATION_MODES, "calibration"),
+                                     (physics, PHYSICS_MODES, "physics")):
+            if value not in allowed:
+                raise ValueError(f"{what} must be one of {', '.join(allowed)}, got {value!r}")
+        self.sensor, self.calibration_mode, self.physics_mode = sensor, calibration, physics
+        self.calibration = EXACT
+        self.dynamics: dict = {}
+        self.exposure = None
         self.physics_hz = physics_hz
         self.dt = 1.0 / physics_hz
         self.camera_size = camera_size
@@ -94,7 +115,11 @@ class SimWorld:
                                 physicsClientId=c)
         self._index_robot()
         self._couple_hands()
-        self.bodies = scene_loader.load_scene(c, scene, self._textures)
+        self.calibration = draw_calibration(scene, self.calibration_mode)
+        self.dynamics = draw_physics(scene, self.physics_mode)
+        self.bodies = scene_loader.load_scene(c, scene, self._textures,
+                                              None if self.physics_mode == "nominal" else self.dynamics)
+        self.exposure = zed.draw_exposure(scene)
         self.scene = scene
         self.lighting = scene_loader.camera_lighting(scene.lighting)
         self.tick = 0
@@ -142,10 +167,12 @@ class SimWorld:
 
     # ------------------------------------------------------------------ control
     def teleport(self, q: np.ndarray) -> None:
-        """Put the canonical joints (and their coupled joints) at ``q`` at rest; targets = q."""
+        """Put the canonical joints (and their coupled joints) at ``q`` at rest; targets = q.
+
+        ``q`` is in reported joint values: the physical joints go to q + the zero offsets."""
         c, r = self.client, self.robot
         q = self._checked(q)
-        for jid, value in zip(self.canonical_ids, q):
+        for jid, value in zip(self.canonical_ids, q + self.calibration.joint_offsets):
             p.resetJointState(r, jid, float(value), 0.0, physicsClientId=c)
         by_id = dict(zip(self.canonical_ids, q))
         for actuator, child, m, off in self._coupled:
@@ -153,11 +180,13 @@ class SimWorld:
         self.set_targets(q)
 
     def set_targets(self, q: np.ndarray) -> None:
-        """Position targets for the 24 canonical joints (clipped to the joint limits)."""
+        """Position targets for the 24 canonical joints (clipped to the joint limits), in reported
+        joint values: the physical joints are driven to q + the zero offsets."""
         q = np.clip(self._checked(q), d.POSITION_LOWER, d.POSITION_UPPER)
         self._targets = q
+        physical = q + self.calibration.joint_offsets
         p.setJointMotorControlArray(
-            self.robot, self.canonical_ids, p.POSITION_CONTROL, targetPositions=q.tolist(),
+            self.robot, self.canonical_ids, p.POSITION_CONTROL, targetPositions=physical.tolist(),
             forces=self._forces, positionGains=self._gains, physicsClientId=self.client)
 
     @staticmethod
@@ -184,9 +213,11 @@ class SimWorld:
 
     # ------------------------------------------------------------------ observation
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
-        """(positions, velocities) of the canonical joints."""
+        """(positions, velocities) of the canonical joints as the encoders report them (the
+        physical position - the zero offsets)."""
         states = p.getJointStates(self.robot, self.canonical_ids, physicsClientId=self.client)
-        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+        return (np.array([s[0] for s in states]) - self.calibration.joint_offsets,
+                np.array([s[1] for s in states]))
 
     def hand_joint_positions(self, side: str) -> dict[str, float]:
         """All 12 joints of one hand (actuated + coupled), as measured."""
@@ -213,12 +244,53 @@ class SimWorld:
             out[name] = {"position": pos.tolist(), "quaternion_xyzw": quat.tolist()}
         return out
 
-    def render_camera(self, camera: str) -> CameraImage:
-        """Render ``left`` or ``right`` of the head stereo pair at the current state."""
-        frame = {"left": d.HEAD_CAMERA_LEFT, "right": d.HEAD_CAMERA_RIGHT}[camera]
-        T = self.link_pose(frame)
+    def camera_poses(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        """(nominal, true) optical frame of ``left`` or ``right``: the nominal one is the URDF's
+        (what the pipeline computes and the frames publish), the true one is where the sim
+        renders from (the nominal head-camera body moved by the drawn calibration offset)."""
+        nominal = self.link_pose({"left": d.HEAD_CAMERA_LEFT, "right": d.HEAD_CAMERA_RIGHT}[camera])
+        offset = self.calibration.camera_offset
+        if np.array_equal(offset, np.eye(4)):
+            return nominal, nominal
+        body = self.link_pose(d.HEAD_CAMERA_BODY)
+        return nominal, body @ offset @ np.linalg.inv(body) @ nominal
+
+    def _render(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         w, h = self.camera_size
         engine = p.ER_BULLET_HARDWARE_OPENGL if self.renderer == "egl" else p.ER_TINY_RENDERER
-        rgb, depth = render(self.client, self.K, T, w, h, lighting=self.lighting,
-                            near=0.05, far=d.HEAD_CAMERA.max_depth, renderer=engine)
-        return CameraImage(camera, rgb, depth, self.K, T)
+        return render(self.client, self.K, T, w, h, lighting=self.lighting,
+                      near=0.05, far=d.HEAD_CAMERA.max_depth, renderer=engine)
+
+    def render_camera(self, camera: str, seq: int | None = None) -> CameraImage:
+        """Render ``left`` or ``right`` of the head stereo pair at the current state (with the
+        zed2 sensor, both cameras render: each one's depth needs the other's view)."""
+        if camera not in ("left", "right"):
+            raise KeyError(camera)
+        return self.render_cameras((camera,), seq)[camera]
+
+    def render_cameras(self, cameras=("left", "right"), seq: int | None = None) -> dict[str, CameraImage]:
+        """Render the named head cameras; ``seq`` numbers the frame (its noise stream; default
+        the physics tick). Published ``T_world_camera`` is the nominal pose."""
+        seq = self.tick if seq is None else int(seq)
+        needed = ("left", "right") if self.sensor == "zed2" else tuple(cameras)
+        poses = {name: self.camera_poses(name) for name in needed}
+        renders = {name: self._render(true) for name, (_, true) in poses.items()}
+        out = {}
+        for name in cameras:
+            rgb, depth = renders[name]
+            if self.sensor == "zed2":
+                rng = frame_rng(self.scene, name, seq)
+                partner = "right" if name == "left" else "left"
+                gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+                rgb = zed.apply_rgb(rgb, self.exposure, rng)
+                depth = zed.stereo_depth(depth, renders[partner][1], gray, self.K, d.HEAD_CAMERA.baseline,
+                                         +1 if name == "left" else -1, rng)
+            out[name] = CameraImage(name, rgb, depth, self.K, poses[name][0])
+        return out
+
+    def variation(self) -> dict:
+        """The scene's drawn variation (ground truth: for scoring and analysis, never the pipeline)."""
+        return {"sensor": self.sensor, "calibration_mode": self.calibration_mode, "physics_mode": self.physics_mode,
+                "calibration": self.calibration.to_json(),
+                "physics": {name: dyn.to_json() for name, dyn in self.dynamics.items()},
+                "exposure": None if self.exposure is None else self.exposure.to_json()}
