@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.policy.config import (ARRIVAL, MANIPULATION, METHODS, START_INITIAL,
+from services.policy.config import (ACT_CHUNK_SIZE, ARRIVAL, MANIPULATION, METHODS, START_INITIAL,
                                     START_PRE_MANIPULATION, PolicyConfig, make_config)
 from services.policy.checkpoint import Checkpoint
 from services.policy.inference import (ChunkExecutor, NonFinitePrediction, ObservationError, Policy,
@@ -57,10 +57,12 @@ def test_each_method_is_a_configuration_of_one_model(method, focus, relative, ph
     config = make_config(method)
     assert (config.observation.focus, config.observation.relative) == (focus, relative)
     assert config.phases == phases and config.start == start
-    # everything else is shared: one model code path, the same size and training recipe
+    # everything else is shared: one model code path, the same size and training recipe; the
+    # baseline keeps ACT's published horizon (2 s: 100 steps at 50 Hz, 30 at our 15 fps)
     reference = make_config("ofa")
     assert config.model == reference.model and config.train == reference.train
-    assert config.augment == reference.augment and config.chunk_size == reference.chunk_size
+    assert config.augment == reference.augment
+    assert config.chunk_size == (ACT_CHUNK_SIZE if method == "act" else reference.chunk_size)
 
 
 @pytest.mark.parametrize("method", list(METHODS))

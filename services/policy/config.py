@@ -154,11 +154,17 @@ class PolicyConfig:
         return _from_dict(cls, data, "config")
 
 
+# ACT's published chunk is 100 steps at 50 Hz: 2 s of motion. At our 15 fps that is 30 steps.
+ACT_CHUNK_SIZE = 30
+
+
 def _method(focus: bool, relative: bool, whole_trajectory: bool = False) -> dict:
     return {
         "observation": ObservationSettings(focus=focus, relative=relative),
         "phases": (ARRIVAL, MANIPULATION) if whole_trajectory else (MANIPULATION,),
         "start": START_INITIAL if whole_trajectory else START_PRE_MANIPULATION,
+        # the baseline keeps its own published horizon; the OFA variants the manipulation's (docs/policy.md)
+        **({"chunk_size": ACT_CHUNK_SIZE} if whole_trajectory else {}),
     }
 
 
