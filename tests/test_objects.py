@@ -31,6 +31,20 @@ EXPECTED_EXTENTS = {
     "can": ((0.066, 0.066, 0.122), 0.001),
     "book": ((0.180, 0.130, 0.030), 0.001),
     "bowl": ((0.150, 0.150, 0.060), 0.001),
+    "cup_tall": ((0.076, 0.076, 0.115), 0.003),
+    "cup_wide": ((0.088, 0.088, 0.090), 0.003),
+    "mug_square_handle": ((0.1175, 0.076, 0.100), 0.005),
+    "mug_big": ((0.1315, 0.090, 0.105), 0.005),
+    "scanner_yellow": ((0.146, 0.070, 0.186), 0.010),
+    "scanner_small": ((0.122, 0.058, 0.158), 0.010),
+    "plush_bear": ((0.130, 0.134, 0.187), 0.015),
+    "plush_bunny": ((0.136, 0.122, 0.211), 0.015),
+    "duck_big": ((0.058, 0.0345, 0.047), 0.005),
+    "duck_small": ((0.045, 0.026, 0.038), 0.005),
+    "bottle_tall": ((0.073, 0.062, 0.206), 0.005),
+    "bottle_short": ((0.079, 0.074, 0.171), 0.005),
+    "tray_large": ((0.300, 0.420, 0.030), 0.003),
+    "tray_small": ((0.260, 0.380, 0.030), 0.003),
     "table": ((TABLE.x_max - TABLE.x_min, TABLE.y_max - TABLE.y_min, TABLE.top_z), 1e-6),
 }
 
@@ -176,7 +190,7 @@ def test_alias_lookup_is_tolerant(query, name):
 
 
 def test_unknown_names_list_the_known_ones():
-    with pytest.raises(UnknownObjectError, match="known objects: cup, mug"):
+    with pytest.raises(UnknownObjectError, match="known objects: cup, cup_tall"):
         CATALOG.get("spaceship")
     assert "spaceship" not in CATALOG
     assert normalize_name(" The  Hand-Sanitizer ") == "hand sanitizer"
@@ -188,14 +202,85 @@ def test_catalog_validation(tmp_path):
     (tmp_path / "catalog.json").write_text(text)
     with pytest.raises(ValueError, match="'mug': mass must be positive"):
         load_catalog(tmp_path / "catalog.json", check_files=False)
-    text = CATALOG_PATH.read_text().replace('"aliases": ["tray"', '"aliases": ["cup", "tray"')
+    text = CATALOG_PATH.read_text().replace('"aliases": ["teddy"', '"aliases": ["loopy", "teddy"')
     (tmp_path / "catalog.json").write_text(text)
-    with pytest.raises(ValueError, match="alias 'cup' names both"):
+    with pytest.raises(ValueError, match="alias 'loopy' names both"):
+        load_catalog(tmp_path / "catalog.json", check_files=False)
+    text = CATALOG_PATH.read_text().replace('"aliases": ["teddy"', '"aliases": ["stuffed toy", "teddy"')
+    (tmp_path / "catalog.json").write_text(text)
+    with pytest.raises(ValueError, match="alias 'stuffed toy' of 'plush_bear' is a kind word"):
+        load_catalog(tmp_path / "catalog.json", check_files=False)
+    text = CATALOG_PATH.read_text().replace('"looks": ["white"], "held_out": true', '"looks": ["white"], "held_out": false')
+    (tmp_path / "catalog.json").write_text(text)
+    with pytest.raises(ValueError, match="kind 'plush toy' needs exactly one held_out instance"):
         load_catalog(tmp_path / "catalog.json", check_files=False)
     text = CATALOG_PATH.read_text().replace('"compliance": {"stiffness": ', '"compliance": {"stiffness": -')
     (tmp_path / "catalog.json").write_text(text)
     with pytest.raises(ValueError, match="'loopy': compliance needs a positive stiffness"):
         load_catalog(tmp_path / "catalog.json", check_files=False)
+
+
+# --- kinds, instances, looks ----------------------------------------------------------------
+
+TASK_KINDS = ["cup", "mug", "barcode scanner", "plush toy", "duck", "bottle", "tray"]
+
+
+def test_every_task_kind_has_three_instances_one_held_out():
+    assert CATALOG.kinds("task") == TASK_KINDS
+    for kind in TASK_KINDS:
+        instances = CATALOG.instances(kind)
+        assert len(instances) >= 3
+        assert len({o.category for o in instances}) == 1     # one grasp per kind (Eq. 1 offsets)
+        assert [o.held_out for o in instances].count(True) == 1 and not instances[0].held_out
+        assert all(o.looks for o in instances)
+        # the looks tell the instances apart: each has a look word no other instance has
+        for o in instances:
+            others = set().union(*(p.look_words for p in instances if p is not o))
+            assert o.look_words - others, f"{o.name} looks like the other {kind}s"
+        # modest variations of the first, so that its grasp program and offsets still fit
+        base = np.array(instances[0].extents)
+        for o in instances[1:]:
+            ratio = np.array(o.extents) / base
+            assert (ratio > 0.7).all() and (ratio < 1.25).all(), (o.name, ratio)
+    assert [o.name for o in CATALOG.instances("cup")] == ["cup", "cup_tall", "cup_wide"]
+    assert CATALOG.instances("plush") == CATALOG.instances("plush toy")   # a kind word works too
+    assert [o.name for o in CATALOG.instances("cup", include_held_out=False)] == ["cup", "cup_tall"]
+
+
+@pytest.mark.parametrize("words, names", [
+    ("cup", ["cup", "cup_tall", "cup_wide"]),                  # a kind: all its instances
+    ("the cups", ["cup", "cup_tall", "cup_wide"]),
+    ("the plush toy", ["loopy", "plush_bear", "plush_bunny"]),
+    ("bottle", ["sanitizer", "bottle_tall", "bottle_short"]),
+    ("the hand sanitizer", ["sanitizer", "bottle_tall", "bottle_short"]),
+    ("loopy", ["loopy"]),                                      # an instance's alias: that one
+    ("Teddy Bear", ["plush_bear"]),
+    ("cup_tall", ["cup_tall"]),
+    ("the red cup", ["cup_tall"]),                             # looks and a kind
+    ("the tall mug", ["mug_square_handle"]),
+    ("the mug with the square handle", ["mug_square_handle"]),
+    ("a small blue duck", ["duck_small"]),
+    ("the big tray", ["tray_large"]),
+    ("the short bottle", ["bottle_short"]),
+    ("the yellow scanner", ["scanner_yellow"]),
+])
+def test_resolve_finds_every_instance_the_words_fit(words, names):
+    assert [o.name for o in CATALOG.resolve(words)] == names
+
+
+def test_resolve_refuses_words_that_fit_nothing():
+    with pytest.raises(UnknownObjectError, match="known kinds: cup, mug, barcode scanner"):
+        CATALOG.resolve("the spaceship")
+    with pytest.raises(UnknownObjectError, match="no cup is 'purple'.*cup_tall: red, tall"):
+        CATALOG.resolve("the purple cup")
+
+
+def test_get_keeps_naming_one_instance():
+    assert CATALOG.get("cup").name == "cup" and CATALOG.get("cup_tall").name == "cup_tall"
+    assert CATALOG.get("bottle").name == "sanitizer"        # a kind word: its default instance
+    for o in CATALOG:  # kind words are not aliases
+        kind_words = {normalize_name(w) for k in CATALOG.kinds() for w in (k, *CATALOG.kind_aliases.get(k, ()))}
+        assert not kind_words & {normalize_name(a) for a in o.aliases}
 
 
 def test_sample_points_are_on_the_surface_and_reproducible():

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from shared.objects.catalog import load_catalog
-from shared.objects.scenes import (SPLITS, TABLE_RECT, WORK_RECT, Scene, TableLook, footprint, make_scene,
-                                   task_for_instruction, task_spec, tasks)
+from shared.objects.scenes import (COLLECT_SEEDS, COLLECT_SPLITS, SPLITS, TABLE_RECT, WORK_RECT, Scene, TableLook,
+                                   footprint, make_scene, resolve_instruction, task_for_instruction, task_spec,
+                                   tasks)
 
 CATALOG = load_catalog()
 TASKS = list(tasks())
@@ -27,7 +28,8 @@ def test_the_seven_tasks_of_the_paper():
                  "lift_tray": "lift the tray with both hands"}
     for name, spec in tasks().items():
         assert spec.instruction == canonical[name]
-        assert CATALOG.get(spec.object).role == "task"
+        assert CATALOG.get(spec.object).role == "task" and CATALOG.get(spec.object).kind == spec.kind
+        assert spec.instances() == [o.name for o in CATALOG.instances(spec.kind)]
         assert spec.hands == (("right", "left") if name == "lift_tray" else ("right",))
         assert spec.success.lift_height > 0 and spec.success.hold_time > 0
     assert task_spec("lift_tray").success.max_tilt_deg == pytest.approx(10.0)
@@ -57,6 +59,25 @@ def test_instructions_resolve_to_tasks():
         task_for_instruction("dance")
 
 
+@pytest.mark.parametrize("instruction, task, words", [
+    ("catch the plush toy", "catch_loopy", "plush toy"),         # a kind's words
+    ("grasp the red cup", "grasp_cup", "red cup"),               # looks and a kind
+    ("pick up the bottle", "grasp_sanitizer", "bottle"),
+    ("please grab loopy", "catch_loopy", "loopy"),               # an instance's alias
+    ("catch the teddy bear", "catch_loopy", "teddy bear"),
+    ("take the mug with the square handle", "take_mug", "mug with the square handle"),
+    ("pinch the small blue duck", "pinch_toy", "small blue duck"),
+    ("lift the big tray", "lift_tray", "big tray"),
+    ("lift the tray with both hands", "lift_tray", "tray"),      # a task's phrase
+    ("pinch the toy", "pinch_toy", "toy"),
+])
+def test_instructions_name_the_object_words_to_look_for(instruction, task, words):
+    spec, found = resolve_instruction(instruction)
+    assert (spec.name, found) == (task, words)
+    assert task_for_instruction(instruction) is spec
+    assert {o.kind for o in CATALOG.resolve(found)} == {spec.kind}   # perception can look for them
+
+
 def test_scene_is_a_pure_function_of_its_arguments():
     for split in SPLITS:
         assert make_scene("grasp_cup", split, 7) == make_scene("grasp_cup", split, 7)
@@ -82,7 +103,8 @@ def test_targets_stay_in_their_split_rectangle(name):
     for seed in SEEDS:
         for split in SPLITS:
             target = make_scene(name, split, seed).target
-            assert target.name == spec.object and target.position[2] == pytest.approx(0.75)
+            assert target.name in spec.instances(split) and target.position[2] == pytest.approx(0.75)
+            assert CATALOG.get(target.name).held_out == (split == "instance")
             assert spec.yaw_range[0] <= target.yaw <= spec.yaw_range[1]
             xy = target.position[:2]
             if split == "position":
@@ -92,14 +114,67 @@ def test_targets_stay_in_their_split_rectangle(name):
             assert all(TABLE_RECT.contains(p) for p in footprint(target, CATALOG))
 
 
-def test_in_and_position_splits_have_the_default_look():
-    default = make_scene("grasp_cup", "in", 0)
+def test_the_plain_splits_have_the_default_table_and_a_little_varied_light():
+    default = json.loads((Path(__file__).resolve().parents[1] / "shared/objects/tasks.json").read_text())
+    light = default["default_lighting"]
+    lights = set()
     for name in TASKS:
-        for split in ("in", "position"):
+        for split in ("in", "position", "instance"):
             scene = make_scene(name, split, 3)
             assert len(scene.objects) == 1 and scene.table.texture is None
             assert scene.table.rgba == CATALOG.get("table").rgba
-            assert scene.lighting == default.lighting
+            lit = scene.lighting
+            lights.add(lit)
+            # within tasks.json's lighting_variation about the default (15° azimuth, 8° elevation)
+            assert math.degrees(math.acos(np.clip(np.dot(lit.direction, light["direction"]), -1, 1))) < 18
+            assert abs(lit.ambient - light["ambient"]) <= 0.08 + 1e-9
+            assert abs(lit.diffuse - light["diffuse"]) <= 0.06 + 1e-9
+            assert min(lit.color) >= 0.92 and lit.shadow is False
+    assert len(lights) == 3 * len(TASKS)
+    # the light is a side stream: the same pose as before it varied, and another draw per seed
+    assert make_scene("grasp_cup", "in", 1).lighting != make_scene("grasp_cup", "in", 2).lighting
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_the_splits_draw_instances_of_the_kind(name):
+    spec = task_spec(name)
+    drawn = {split: {make_scene(name, split, seed).target.name for seed in SEEDS} for split in SPLITS}
+    kept = [o.name for o in CATALOG.instances(spec.kind) if not o.held_out]
+    held = [o.name for o in CATALOG.instances(spec.kind) if o.held_out]
+    for split in COLLECT_SPLITS:
+        assert drawn[split] == set(kept)          # uniform among the kept ones: all of them in 40 seeds
+    assert drawn["instance"] == set(held) and len(held) == 1
+
+
+def test_no_demonstration_scene_has_a_held_out_instance():
+    """Collection (ofa collect, ofa experiment) draws its scenes from the collection splits and
+    seeds: not one of them puts a held-out instance on the table."""
+    held = {o.name for o in CATALOG if o.held_out}
+    for name in TASKS:
+        for split in COLLECT_SPLITS:
+            for seed in COLLECT_SEEDS:
+                scene = make_scene(name, split, seed)
+                assert not held & {o.name for o in scene.objects}, (name, split, seed)
+
+
+def test_a_placement_may_add_objects_the_scene_did_not_draw():
+    scene = make_scene("grasp_cup", "in", 0, placement={"cup": {"xy": [0.5, -0.2], "yaw": 0.0},
+                                                        "cup_wide": {"xy": [0.5, 0.0]}})
+    assert [(o.name, o.role) for o in scene.objects] == [("cup", "target"), ("cup_wide", "distractor")]
+    assert scene.object("cup_wide").position == (0.5, 0.0, 0.75)
+    assert scene == make_scene("grasp_cup", "in", 0, placement={"cup": {"xy": [0.5, -0.2], "yaw": 0.0},
+                                                                "cup_wide": {"xy": [0.5, 0.0]}})
+    assert Scene.from_json(json.loads(json.dumps(scene.to_json()))) == scene
+    # one placed instance of the kind: it is the target, whichever the seed drew
+    for seed in range(6):
+        only = make_scene("grasp_cup", "in", seed, placement={"cup_wide": {"xy": [0.5, -0.2]}})
+        assert [o.name for o in only.objects] == ["cup_wide"]
+    # another task's object is added beside the drawn target
+    mixed = make_scene("take_mug", "in", 2, placement={"cup": {"xy": [0.75, 0.3]}})
+    assert CATALOG.get(mixed.target.name).kind == "mug"
+    assert mixed.object("cup").role == "distractor"
+    with pytest.raises(ValueError, match="overlaps"):
+        make_scene("grasp_cup", "in", 0, placement={"cup": {"xy": [0.5, -0.2]}, "cup_tall": {"xy": [0.52, -0.2]}})
 
 
 def _segment_distance(p, a, b):
@@ -165,7 +240,7 @@ def test_explicit_placement_overrides_the_draw():
     free_yaw = make_scene("take_mug", "in", 4, placement={"mug": {"xy": [0.5, -0.2]}}).target
     assert task_spec("take_mug").yaw_range[0] <= free_yaw.yaw <= task_spec("take_mug").yaw_range[1]
     drawn = make_scene("grasp_cup", "background", 8)
-    placed = make_scene("grasp_cup", "background", 8, placement={"cup": {"xy": [0.45, -0.25]}})
+    placed = make_scene("grasp_cup", "background", 8, placement={drawn.target.name: {"xy": [0.45, -0.25]}})
     assert (placed.table, placed.lighting) == (drawn.table, drawn.lighting)
     assert [o.name for o in placed.objects] == [o.name for o in drawn.objects]
     distractor = drawn.objects[1].name
@@ -199,7 +274,7 @@ def test_table_look_validation(table, message):
 
 @pytest.mark.parametrize("placement, message", [
     ({"spaceship": {"xy": [0.5, -0.2]}}, "unknown object 'spaceship'; known objects: cup"),
-    ({"mug": {"xy": [0.5, -0.2]}}, r"not in this scene: \['cup'\]"),
+    ({"table": {"xy": [0.5, -0.2]}}, r"placement names \['table'\], which cannot be placed"),
     ({"cup": {"xy": [2.0, 0.0]}}, "is off the table"),
     ({"cup": {"xy": [1.04, 0.0]}}, "is off the table"),
     ({"cup": {"xy": [float("nan"), 0.0]}}, "must be 2 finite numbers"),

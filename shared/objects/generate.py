@@ -75,20 +75,22 @@ def container(bottom_r, top_r, height, wall, floor, count, sectors) -> Model:
     return Model(cad.sweep(sections)[0], container_pieces(sections, rows, sectors))
 
 
-def cup() -> Model:
-    return container(0.033, 0.040, 0.100, wall=0.003, floor=0.006, count=64, sectors=16)
+def cup(bottom_r: float = 0.033, top_r: float = 0.040, height: float = 0.100) -> Model:
+    return container(bottom_r, top_r, height, wall=0.003, floor=0.006, count=64, sectors=16)
 
 
 def bowl() -> Model:
     return container(0.035, 0.075, 0.060, wall=0.004, floor=0.005, count=64, sectors=16)
 
 
-def mug() -> Model:
+def mug(radius: float = 0.041, height: float = 0.095, low: float = 0.016, high: float = 0.082,
+        corner: float = 0.012) -> Model:
     """Straight mug; the handle is a tube swept from a hole in the wall to a mirrored hole. The
     bar stands 3 cm off the wall, so that the Inspire fingers curl round it (in a 2.3 cm gap
-    their tips struck the wall)."""
-    radius, height, count = 0.041, 0.095, 72
-    low, high, thickness, reach, width_steps = 0.016, 0.082, 0.011, 0.036, 2
+    their tips struck the wall). `corner`: the radius of the handle's bends (a D handle's are
+    round, a square handle's tight)."""
+    count = 72
+    thickness, reach, width_steps = 0.011, 0.036, 2
     rings = (low - thickness / 2, low, low + thickness / 2,
              high - thickness / 2, high, high + thickness / 2)
     profile, rows = container_profile(radius, radius, height, wall=0.004, floor=0.008,
@@ -106,7 +108,7 @@ def mug() -> Model:
     lower = grid[cells[:, 0], cells[:, 1]]
     upper = grid[2 * first + 5 - cells[:, 0], cells[:, 1]]  # mirror rows about mid-height
     path = cad.rounded_path([(radius, 0, low), (radius + reach, 0, low),
-                             (radius + reach, 0, high), (radius, 0, high)], 0.012, 30)
+                             (radius + reach, 0, high), (radius, 0, high)], corner, 30)
     loops = cad.tube_sections(body.vertices[lower], path, (0, 1, 0),
                               lambda u, v, s: cad.superellipse(u, v))[:-1]
     visual, _ = cad.sweep([lower, *loops, upper], base=body)
@@ -119,18 +121,22 @@ def mug() -> Model:
 
 # --- sanitizer: lathe bottle with a nozzle swept out of the pump head -------------------------
 
-def sanitizer() -> Model:
-    count, nozzle_z, nozzle_steps = 48, 0.176, 2
+def sanitizer(radius: float = 0.034, shoulder_z: float = 0.118) -> Model:
+    """Round pump bottle: body of `radius` up to `shoulder_z`, an elliptic shoulder to the
+    collar, the pump head on top; everything above the shoulder is the same for every bottle."""
+    count, nozzle_steps = 48, 2
+    lift = shoulder_z - 0.118                 # the pump parts ride on the shoulder
+    nozzle_z = 0.176 + lift
     band_bottom = (0.0145, nozzle_z - 0.004)  # lowest ring of the hole the nozzle starts in
-    shoulder = [(0.013 + 0.021 * np.cos(a), 0.118 + 0.024 * np.sin(a))
+    shoulder = [(0.013 + (radius - 0.013) * np.cos(a), shoulder_z + 0.024 * np.sin(a))
                 for a in np.radians(np.arange(15, 91, 15))]
     parts = {
-        "body": [(0.0, 0.0), (0.031, 0.0), (0.034, 0.003), (0.034, 0.118), *shoulder],
-        "collar": [(0.016, 0.142), (0.016, 0.158), (0.005, 0.158)],
-        "stem": [(0.005, 0.168)],
-        "head": [(0.0145, 0.168), band_bottom, (0.0145, nozzle_z),
-                 (0.0145, nozzle_z + 0.004), (0.0145, 0.185), (0.0125, 0.1878),
-                 (0.008, 0.189), (0.0, 0.189)],
+        "body": [(0.0, 0.0), (radius - 0.003, 0.0), (radius, 0.003), (radius, shoulder_z), *shoulder],
+        "collar": [(0.016, 0.142 + lift), (0.016, 0.158 + lift), (0.005, 0.158 + lift)],
+        "stem": [(0.005, 0.168 + lift)],
+        "head": [(0.0145, 0.168 + lift), band_bottom, (0.0145, nozzle_z),
+                 (0.0145, nozzle_z + 0.004), (0.0145, 0.185 + lift), (0.0125, 0.1878 + lift),
+                 (0.008, 0.189 + lift), (0.0, 0.189 + lift)],
     }
     profile = [p for points in parts.values() for p in points]
     sections = cad.lathe(profile, count)
@@ -144,7 +150,7 @@ def sanitizer() -> Model:
     cells = cad.patch_boundary((band, band + 2), cols)
     hole = grid[cells[:, 0], cells[:, 1]]
     path = cad.rounded_path([(0.0145, 0, nozzle_z), (0.034, 0, nozzle_z),
-                             (0.040, 0, nozzle_z - 0.004)], 0.004, 10)
+                             (0.040, 0, nozzle_z - 0.004)], 0.004, 10)  # the same spout on every bottle
     def tapered(u, v, s):  # the spout narrows by a fifth towards its tip
         return cad.superellipse(u * (1 - 0.2 * s), v * (1 - 0.2 * s))
 
@@ -160,8 +166,8 @@ def sanitizer() -> Model:
 
 # --- tray: rounded-rectangle loft with a lip that widens into handles -------------------------
 
-def tray() -> Model:
-    half_x, half_y, corner, count = 0.13, 0.17, 0.03, 120
+def tray(half_x: float = 0.13, half_y: float = 0.17) -> Model:
+    corner, count = 0.03, 120
     height, lip, wall, floor, flare = 0.030, 0.004, 0.005, 0.005, 0.006
     points, normals = cad.rounded_rectangle(half_x, half_y, corner, count)
     lip_width = 0.004 + 0.020 * np.abs(normals[:, 1]) ** 8  # 24 mm at the short ends (±y)
@@ -195,8 +201,10 @@ SCANNER_PIECES = {"foot": [0, 1, 2, 3, 16, 17], "grip": [3, 4, 7, 15, 16],
                   "trigger": [4, 5, 6, 7], "head": [7, 8, 9, 10, 11, 12, 13, 14, 15]}
 
 
-def scanner() -> Model:
-    visual, loops = cad.extrude(SCANNER_OUTLINE[:, :2], SCANNER_OUTLINE[:, 2], bevel=0.003)
+def scanner(scale=(1.0, 1.0, 1.0)) -> Model:
+    """`scale`: (x, z, width) factors of the outline: scanners of other sizes, same shape."""
+    outline = SCANNER_OUTLINE * np.asarray(scale)
+    visual, loops = cad.extrude(outline[:, :2], outline[:, 2], bevel=0.003)
     pieces = [convex_hull(np.concatenate([lp[idx] for lp in loops]))
               for idx in SCANNER_PIECES.values()]
     return Model(visual, pieces)
@@ -283,18 +291,62 @@ def blob(parts, centre, reach, subdivisions, blend) -> Model:
     return Model(surface, pieces, max_hull_vertices=150)
 
 
+BEAR_PARTS = [  # a sitting teddy: rounder and a little smaller than Loopy, round ears, stub tail
+    ((0.000, 0.000, 0.048), (0.052, 0.056, 0.058)),    # body
+    ((0.006, 0.000, 0.128), (0.050, 0.056, 0.050)),    # head
+    ((0.050, 0.000, 0.116), (0.018, 0.024, 0.016)),    # muzzle
+    *mirrored((0.000, 0.040, 0.172), (0.012, 0.017, 0.017)),  # ears
+    *mirrored((0.028, 0.050, 0.070), (0.020, 0.017, 0.030)),  # arms
+    *mirrored((0.040, 0.028, 0.012), (0.028, 0.020, 0.014)),  # feet
+    ((-0.050, 0.000, 0.020), (0.013, 0.013, 0.013)),   # tail
+]
+BUNNY_PARTS = [  # a sitting bunny: slimmer, long upright ears, big feet, a round tail
+    ((0.000, 0.000, 0.046), (0.046, 0.052, 0.056)),    # body
+    ((0.010, 0.000, 0.122), (0.045, 0.050, 0.046)),    # head
+    ((0.048, 0.000, 0.112), (0.014, 0.020, 0.014)),    # muzzle
+    *mirrored((-0.004, 0.022, 0.188), (0.012, 0.014, 0.040)),  # ears
+    *mirrored((0.026, 0.046, 0.068), (0.018, 0.015, 0.028)),  # arms
+    *mirrored((0.044, 0.026, 0.012), (0.034, 0.018, 0.013)),  # feet
+    ((-0.048, 0.000, 0.026), (0.017, 0.017, 0.017)),   # tail
+]
+SMALL_DUCK_PARTS = [  # a chick: a bigger head on a smaller body, a short beak
+    ((0.000, 0.000, 0.011), (0.017, 0.013, 0.012)),    # body
+    ((0.009, 0.000, 0.028), (0.010, 0.010, 0.010)),    # head
+    ((0.020, 0.000, 0.027), (0.005, 0.004, 0.0025)),   # beak
+    ((-0.016, 0.000, 0.016), (0.005, 0.005, 0.004)),   # tail
+]
+
+
+def scaled(parts, factor: float) -> list[tuple]:
+    return [(tuple(factor * c for c in centre), tuple(factor * r for r in radii))
+            for centre, radii in parts]
+
+
 def loopy() -> Model:
     return blob(LOOPY_PARTS, (0.0, 0.0, 0.06), 0.25, subdivisions=5, blend=0.012)
 
 
-def toy() -> Model:
-    return blob(DUCK_PARTS, (0.0, 0.0, 0.012), 0.06, subdivisions=4, blend=0.004)
+def plush(parts) -> Model:
+    """Another plush: four subdivisions (Loopy's five make a mesh four times the size)."""
+    return blob(parts, (0.0, 0.0, 0.06), 0.25, subdivisions=4, blend=0.012)
+
+
+def toy(parts=DUCK_PARTS) -> Model:
+    return blob(parts, (0.0, 0.0, parts[0][0][2]), 0.06, subdivisions=4, blend=0.004)
 
 
 MODELS: dict[str, Callable[[], Model]] = {
-    "cup": cup, "mug": mug, "scanner": scanner, "loopy": loopy, "toy": toy,
-    "sanitizer": sanitizer, "tray": tray, "cube": cube, "can": can, "book": book, "bowl": bowl,
-    "table": table,
+    "cup": cup, "cup_tall": lambda: cup(0.031, 0.038, 0.115), "cup_wide": lambda: cup(0.036, 0.044, 0.090),
+    "mug": mug, "mug_square_handle": lambda: mug(0.038, 0.100, 0.018, 0.086, corner=0.003),
+    "mug_big": lambda: mug(0.045, 0.105, 0.018, 0.090),
+    "scanner": scanner, "scanner_yellow": lambda: scanner((1.08, 1.08, 1.1)),
+    "scanner_small": lambda: scanner((0.9, 0.92, 0.9)),
+    "loopy": loopy, "plush_bear": lambda: plush(BEAR_PARTS), "plush_bunny": lambda: plush(BUNNY_PARTS),
+    "toy": toy, "duck_big": lambda: toy(scaled(DUCK_PARTS, 1.15)), "duck_small": lambda: toy(SMALL_DUCK_PARTS),
+    "sanitizer": sanitizer, "bottle_tall": lambda: sanitizer(0.031, 0.135),
+    "bottle_short": lambda: sanitizer(0.037, 0.100),
+    "tray": tray, "tray_large": lambda: tray(0.14, 0.18), "tray_small": lambda: tray(0.12, 0.16),
+    "cube": cube, "can": can, "book": book, "bowl": bowl, "table": table,
 }
 
 

@@ -1,8 +1,12 @@
-"""Tasks and scenes: which object a task handles, where it is placed, how the scene looks.
+"""Tasks and scenes: which kind of object a task handles, which instance of it is on the table,
+where it is placed, how the scene looks.
 
 The data lives in tasks.json; `make_scene(task, split, seed, placement)` draws a `Scene` from
-it as a pure function of its arguments (its random stream is seeded from a digest of
-(task, split, seed), never from Python's salted hash()). A Scene crosses the bus as JSON
+it as a pure function of its arguments (its random streams are seeded from digests of
+(task, split, seed), never from Python's salted hash()). A task names a `kind` ("cup"); the
+scene's target is one instance of it (`scene.target.name`, e.g. "cup_tall"): the splits in,
+position and background draw it among the instances not held out, the split instance puts the
+held-out one on the table. A Scene crosses the bus as JSON
 (`to_json` / `from_json`); the sim loads it with services/sim/scene_loader.py.
 
 Object poses are mesh-frame poses in world (catalog.py): upright on the table top, turned by
@@ -26,7 +30,8 @@ from .catalog import Catalog, UnknownObjectError, load_catalog, normalize_name
 
 TASKS_PATH = Path(__file__).with_name("tasks.json")
 TEXTURE_DIR = Path(__file__).with_name("textures")
-SPLITS = ("in", "position", "background")
+SPLITS = ("in", "position", "background", "instance")
+COLLECT_SPLITS = ("in", "position", "background")   # never the held-out instance
 # Scene seeds by use: no scene a policy is tested on was demonstrated, and the scene a user is
 # shown (`ofa demo`, the sim's start-up scene) was neither demonstrated nor in a published evaluation.
 COLLECT_SEEDS = range(0, 1000)                  # demonstrations draw 0, 1, …
@@ -93,7 +98,7 @@ class SuccessCriteria:
 @dataclass(frozen=True)
 class TaskSpec:
     name: str
-    object: str                         # catalog name of the target
+    kind: str                           # catalog kind of the target ("cup"): any of its instances
     hands: tuple[str, ...]              # "right", "left"
     instructions: tuple[str, ...]       # the first is the canonical one
     collection: Rect                    # where demonstrations place the object
@@ -104,6 +109,20 @@ class TaskSpec:
     @property
     def instruction(self) -> str:
         return self.instructions[0]
+
+    @property
+    def object(self) -> str:
+        """The kind's default instance (its first in the catalog). The object of one scene is
+        `scene.target.name`: ground truth and evaluation use that."""
+        return load_catalog().instances(self.kind)[0].name
+
+    def instances(self, split: str | None = None) -> list[str]:
+        """Instance names the split draws the target from (None: every instance of the kind)."""
+        objects = load_catalog().instances(self.kind)
+        if split is None:
+            return [o.name for o in objects]
+        held = split == "instance"
+        return [o.name for o in objects if o.held_out == held]
 
     def region(self, split: str) -> Rect:
         return self.position_test if split == "position" else self.collection
@@ -140,24 +159,29 @@ class SceneRules:
     table_margin: float                            # m between a footprint and the table edge
     default_lighting: Lighting
     background: dict                               # ranges of the background split
+    lighting_variation: dict                       # small ranges about the default, other splits
 
     @classmethod
     def from_json(cls, data: dict) -> "SceneRules":
         return cls({hand: tuple(h["approach_xy"]) for hand, h in data["hands"].items()},
                    data["placement"]["gap"], data["placement"]["table_margin"],
-                   Lighting.from_json(data["default_lighting"]), data["background"])
+                   Lighting.from_json(data["default_lighting"]), data["background"],
+                   data["lighting_variation"])
 
 
 def _task_from_json(name: str, data: dict, catalog: Catalog, hands) -> TaskSpec:
     task = TaskSpec(
-        name=name, object=catalog.get(data["object"]).name, hands=tuple(data["hands"]),
+        name=name, kind=str(data["kind"]), hands=tuple(data["hands"]),
         instructions=tuple(data["instructions"]), collection=Rect.from_json(data["collection"]),
         position_test=Rect.from_json(data["position_test"]),
         yaw_range=tuple(math.radians(a) for a in data["yaw_deg"]),
         success=SuccessCriteria(**data["success"]))
     problems = []
-    if catalog.get(task.object).role != "task":
-        problems.append(f"{task.object!r} is not a task object")
+    instances = catalog.instances(task.kind)
+    if not instances or any(o.role != "task" for o in instances):
+        problems.append(f"{task.kind!r} is not a kind of task objects")
+    elif not ([o for o in instances if o.held_out] and [o for o in instances if not o.held_out]):
+        problems.append(f"kind {task.kind!r} needs instances to demonstrate and one held out")
     if not task.hands or not set(task.hands) <= set(hands):
         problems.append(f"hands must be some of {sorted(hands)}")
     if not task.instructions:
@@ -195,21 +219,70 @@ def task_spec(name: str) -> TaskSpec:
 
 
 def task_for_instruction(instruction: str) -> TaskSpec:
-    """The task an instruction asks for: one of its phrases, or else the only task whose
-    object it names ("please grasp the hand sanitizer" -> grasp_sanitizer)."""
+    """The task an instruction asks for (see `resolve_instruction`, which also says which object
+    words to look for)."""
+    return resolve_instruction(instruction)[0]
+
+
+def resolve_instruction(instruction: str) -> tuple[TaskSpec, str]:
+    """The task an instruction asks for and the words naming its object, for perception to look
+    for: one of the task's phrases, or else the only task whose kind the instruction names, by
+    a word of the kind ("catch the plush toy" -> catch_loopy, "plush toy"), by looks and a kind
+    ("grasp the red cup" -> grasp_cup, "red cup") or by an instance's name or alias ("please
+    grab loopy" -> catch_loopy, "loopy"). The longest naming wins ("plush toy" over "toy")."""
     text = normalize_name(instruction)
-    all_tasks = _load()[0].values()
-    for task in all_tasks:
-        if text in map(normalize_name, task.instructions):
-            return task
+    tokens = text.split()
+    all_tasks = list(_load()[0].values())
     catalog = load_catalog()
-    named = [task for task in all_tasks
-             if any(re.search(rf"\b{re.escape(normalize_name(alias))}s?\b", text)
-                    for alias in (task.object, *catalog.get(task.object).aliases))]
-    if len(named) == 1:
-        return named[0]
+    exact = [task for task in all_tasks if text in map(normalize_name, task.instructions)]
+    best: dict[str, tuple[int, str]] = {}        # task -> (words matched, object words)
+    for task in exact or all_tasks:
+        for length, words in _object_mentions(tokens, task.kind, catalog):
+            if task.name not in best or length > best[task.name][0]:
+                best[task.name] = (length, words)
+    if exact:
+        return exact[0], best.get(exact[0].name, (0, exact[0].kind))[1]
+    if best:
+        longest = max(length for length, _ in best.values())
+        named = [t for t in all_tasks if t.name in best and best[t.name][0] == longest]
+        if len(named) == 1:
+            return named[0], best[named[0].name][1]
     raise ValueError(f"no single task matches {instruction!r}; say one of: "
                      + "; ".join(t.instruction for t in all_tasks))
+
+
+def _object_mentions(tokens: list[str], kind: str, catalog: Catalog):
+    """(words matched, object words) for each run of the tokens naming the kind or one of its
+    instances; look words just before a kind word ("red cup") or after it with "with" ("mug with
+    the square handle") belong to the object words."""
+    instances = catalog.instances(kind)
+    looks = set().union(*(o.look_words for o in instances))
+    phrases = [(w, True) for w in (kind, *catalog.kind_aliases.get(kind, ()))]
+    phrases += [(w, False) for o in instances for w in (o.name, *o.aliases)]
+    for phrase, is_kind in phrases:
+        parts = normalize_name(phrase).split()
+        for i in range(len(tokens) - len(parts) + 1):
+            window = tokens[i:i + len(parts)]
+            if window[:-1] != parts[:-1] or window[-1] not in (parts[-1], parts[-1] + "s", parts[-1] + "es"):
+                continue
+            if not is_kind:
+                yield len(parts), " ".join(parts)
+                continue
+            start = i
+            while start > 0 and tokens[start - 1] in looks:
+                start -= 1
+            end = i + len(parts)
+            after = end
+            if after < len(tokens) and tokens[after] == "with":
+                k = after + 1
+                while k < len(tokens) and tokens[k] in ("the", "a", "an"):
+                    k += 1
+                run = k
+                while run < len(tokens) and tokens[run] in looks:
+                    run += 1
+                if run > k:
+                    end = run
+            yield len(parts), " ".join(tokens[start:i] + parts + tokens[i + len(parts):end])
 
 
 # --- scenes -----------------------------------------------------------------------------------
@@ -324,9 +397,12 @@ def _finite(values, count: int, what: str) -> tuple[float, ...]:
     return out
 
 
-def scene_rng(task: str, split: str, seed: int) -> np.random.Generator:
-    """The random stream of one scene: stable across processes and platforms."""
-    digest = hashlib.sha256(f"ofa-scene/{task}/{split}/{seed}".encode()).digest()
+def scene_rng(task: str, split: str, seed: int, stream: str = "") -> np.random.Generator:
+    """The random stream of one scene: stable across processes and platforms. `stream` names a
+    side stream (the instance drawn, the light of the plain splits), so that adding one leaves
+    the poses the main stream draws as they were."""
+    suffix = f"/{stream}" if stream else ""
+    digest = hashlib.sha256(f"ofa-scene/{task}/{split}/{seed}{suffix}".encode()).digest()
     return np.random.default_rng(int.from_bytes(digest[:16], "little"))
 
 
@@ -334,10 +410,14 @@ def make_scene(task: str, split: str = "in", seed: int = 0,
                placement: dict | None = None, table: TableLook | None = None) -> Scene:
     """Draw the scene of `task` for `split` and `seed`.
 
-    `placement` fixes objects instead of drawing them: {"cup": {"xy": [x, y], "yaw": a}} (yaw
-    in rad, optional: drawn if absent); names may be aliases and must name objects of the
-    scene. `table` fixes the table's look and leaves the rest of the scene as the seed draws it:
-    the same scene on another table. Raises ValueError for an unknown task, split or object, a
+    The target is an instance of the task's kind: drawn uniformly among those not held out (in,
+    position, background) or the held-out one (instance). `placement` fixes objects instead of
+    drawing them: {"cup": {"xy": [x, y], "yaw": a}} (yaw in rad, optional: drawn if absent);
+    names may be aliases. Placing an instance of the task's kind while the drawn one is not
+    placed makes the first placed one the target; every other placed object that the scene
+    did not draw is added as a distractor at its pose (two cups on the table: place both).
+    `table` fixes the table's look and leaves the rest of the scene as the seed draws it: the
+    same scene on another table. Raises ValueError for an unknown task, split or object, a
     non-finite or off-table pose, or objects that overlap.
     """
     spec = task_spec(task)
@@ -350,7 +430,14 @@ def make_scene(task: str, split: str = "in", seed: int = 0,
     rng = scene_rng(task, split, int(seed))
     fixed = _parse_placement(placement or {}, catalog)
     drawn_table, lighting = _draw_look(split, rules, catalog, rng)  # first: placements keep the look
+    if split != "background":
+        lighting = _vary_light(rules, scene_rng(task, split, int(seed), "light"))
     table = drawn_table if table is None else table
+    candidates = spec.instances(split)
+    target = candidates[int(scene_rng(task, split, int(seed), "instance").integers(len(candidates)))]
+    placed_kind = [name for name in fixed if catalog.get(name).kind == spec.kind]
+    if placed_kind and target not in fixed:
+        target = placed_kind[0]
 
     distractors = []
     if split == "background":
@@ -358,13 +445,13 @@ def make_scene(task: str, split: str = "in", seed: int = 0,
         count = int(rng.integers(count_range[0], count_range[1] + 1))
         distractors = [str(name) for name in
                        rng.choice(catalog.names("distractor"), count, replace=False)]
-    unknown = set(fixed) - {spec.object, *distractors}
-    if unknown:
-        raise ValueError(f"placement names {sorted(unknown)}, which are not in this scene: "
-                         f"{[spec.object, *distractors]}")
+    added = [name for name in fixed if name not in {target, *distractors}]
+    fixtures = [name for name in added if catalog.get(name).role == "fixture"]
+    if fixtures:
+        raise ValueError(f"placement names {fixtures}, which cannot be placed on the table")
 
     placed: list[PlacedObject] = []
-    for name, role in [(spec.object, "target"), *((n, "distractor") for n in distractors)]:
+    for name, role in [(target, "target"), *((n, "distractor") for n in distractors)]:
         if name in fixed:
             xy, yaw = fixed[name]
             yaw = rng.uniform(*spec.yaw_range) if yaw is None and role == "target" else yaw
@@ -376,9 +463,41 @@ def make_scene(task: str, split: str = "in", seed: int = 0,
             obj = PlacedObject(name, role, (float(xy[0]), float(xy[1]), TABLE.top_z),
                                float(rng.uniform(*spec.yaw_range)))
         else:
-            obj = _draw_distractor(name, spec, placed, rules, catalog, rng)
+            obj = _draw_distractor(name, spec, placed + _added(added, fixed, task, split, seed),
+                                   rules, catalog, rng)
+        placed.append(obj)
+    for obj in _added(added, fixed, task, split, seed):
+        _check_fits(obj, placed, rules, catalog)
         placed.append(obj)
     return Scene(task, split, int(seed), tuple(placed), table, lighting)
+
+
+def _added(names, fixed, task: str, split: str, seed: int) -> list[PlacedObject]:
+    """The placed objects the scene did not draw, as distractors (a yaw left out is drawn from
+    a side stream, the same however many of them there are)."""
+    out = []
+    for name in names:
+        xy, yaw = fixed[name]
+        if yaw is None:
+            yaw = float(scene_rng(task, split, int(seed), f"added/{name}").uniform(-math.pi, math.pi))
+        out.append(PlacedObject(name, "distractor", (xy[0], xy[1], TABLE.top_z), yaw))
+    return out
+
+
+def _vary_light(rules: SceneRules, rng: np.random.Generator) -> Lighting:
+    """The default light varied by tasks.json's small `lighting_variation` ranges."""
+    base, v = rules.default_lighting, rules.lighting_variation
+    x, y, z = base.direction
+    azimuth = math.atan2(y, x) + math.radians(rng.uniform(*v["azimuth_deg"]))
+    elevation = math.asin(z / math.sqrt(x * x + y * y + z * z)) + math.radians(rng.uniform(*v["elevation_deg"]))
+    direction = (math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth),
+                 math.sin(elevation))
+    colour = tuple(float(c) for c in rng.uniform(*v["color"], size=3))
+    return Lighting(direction, colour, base.distance,
+                    float(np.clip(base.ambient + rng.uniform(*v["ambient"]), 0.0, 1.0)),
+                    float(np.clip(base.diffuse + rng.uniform(*v["diffuse"]), 0.0, 1.0)),
+                    float(np.clip(base.specular + rng.uniform(*v["specular"]), 0.0, 1.0)),
+                    base.shadow)
 
 
 def _parse_placement(placement: dict, catalog: Catalog) -> dict[str, tuple]:
