@@ -271,6 +271,8 @@ class SimWorld:
     def render_cameras(self, cameras=("left", "right"), seq: int | None = None) -> dict[str, CameraImage]:
         """Render the named head cameras; ``seq`` numbers the frame (its noise stream; default
         the physics tick). Published ``T_world_camera`` is the nominal pose."""
+        if not cameras:
+            return {}
         seq = self.tick if seq is None else int(seq)
         needed = ("left", "right") if self.sensor == "zed2" else tuple(cameras)
         poses = {name: self.camera_poses(name) for name in needed}
