@@ -30,7 +30,7 @@ from shared.errors import OfaError
 from shared.geometry import pose_from_transform, transform_from_pose
 from shared.messages import ServoTarget
 from shared.observer import Observer, ObserverTimeout
-from shared.objects.scenes import task_spec
+from shared.objects.scenes import COLLECT_SPLITS, target_name, task_spec
 from shared.pre_manipulation import PreManipulation
 from shared.robot import description as d
 from shared.robot.kinematics import RobotKinematics
@@ -114,22 +114,26 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     spec = task_spec(task)
     recorder.clear()
     planner_frames = _planner_camera(bus)["frames"]
+    if split not in COLLECT_SPLITS:  # the instance split's object is held out of every demonstration
+        raise ValueError(f"demonstrations are collected in {', '.join(COLLECT_SPLITS)}, never in {split!r}")
     scene = bus.query(bus.keys.sim_reset, {"task": task, "split": split, "seed": seed}, timeout=WAIT_S)
     bus.query(bus.keys.robot_hold, {}, timeout=WAIT_S)
-    truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
-    detector = SuccessDetector.for_task(task, truth["position"], truth["quaternion_xyzw"])
+    ground_truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)
+    name = target_name(ground_truth, spec.object)                    # the instance on the table
+    truth = ground_truth["objects"][name]
+    detector = SuccessDetector.for_task(task, truth["position"], truth["quaternion_xyzw"], name)
     T_object = transform_from_pose(truth["position"], truth["quaternion_xyzw"])
     recorder.wait_for(lambda: recorder.latest_state is not None and recorder.latest_state.stamp == 0.0,
                       "the robot state after the reset")
     _wait_for_planner_frame(bus, planner_frames)
-    expert = Expert(task, np.random.default_rng([seed, 0xE4]))
+    expert = Expert(task, np.random.default_rng([seed, 0xE4]), obj=name)
     # T_m as the planner chooses it at run time (from the true pose here, from perception there)
-    reply = bus.query(bus.keys.planner_pre_manipulation, {"object": spec.object, "task": task, **truth}, timeout=WAIT_S)
+    reply = bus.query(bus.keys.planner_pre_manipulation, {"object": name, "task": task, **truth}, timeout=WAIT_S)
     reachable = [c for c in reply["candidates"] if c.get("reachable")]
     if not reachable:
         raise ValueError(f"the planner finds no reachable pre-manipulation pose: {reply['candidates'][0].get('reason')}")
     steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin, PreManipulation.from_json(reachable[0]),
-                            planner_paths(bus, spec.object, truth))
+                            planner_paths(bus, name, truth))
     start_palms = {s: transform_from_pose(recorder.latest_state.palm_poses[i, :3], recorder.latest_state.palm_poses[i, 3:])
                    for i, s in enumerate(d.SIDES)}
     pre_manipulation = _rows({s: pm.poses.get(s, start_palms[s]) for s in d.SIDES})
@@ -157,10 +161,10 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
             reason = bus.query(bus.keys.health("robot"), timeout=5.0).get("last_error")
             raise ValueError(f"the robot refused servo step {seq}: {reason}")
         t = after.stamp
-        truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][spec.object]
+        truth = bus.query(bus.keys.sim_ground_truth, timeout=WAIT_S)["objects"][name]
         status = detector.update(t, truth["position"], truth["quaternion_xyzw"])
     meta = {"seed": seed, "split": split, "twin_revision": scene["twin_revision"],
-            "success": bool(status.success), "object": spec.object,
+            "success": bool(status.success), "object": name,
             "sides": list(pm.sides), "pre_manipulation": pm.name, "lift_height": round(status.height, 4),
             "held_for_s": round(status.held_for, 3)}
     if status.success or keep_failures:

@@ -27,7 +27,7 @@ from deploy.graph import EVALUATOR_IDENTITY, GRAPH
 from ofa.runtime import lockstep_runtime
 from services.policy.ablation import IMAGE_ABLATIONS
 from shared.errors import OfaError
-from shared.objects.scenes import EVAL_SEED, TableLook, task_spec
+from shared.objects.scenes import EVAL_SEED, TableLook, target_name, task_spec
 from shared.success import SuccessDetector
 
 log = logging.getLogger("ofa.eval")
@@ -53,9 +53,10 @@ class GroundTruthWatcher:
         truth = bus.query(bus.keys.sim_ground_truth, timeout=10)
         # the scene as loaded, placements included (sim/scene and sim/reset do not show them)
         self.scene = truth.get("scene")
-        rest = truth["objects"][self.spec.object]
+        self.object = target_name(truth, self.spec.object)         # the instance on the table
+        rest = truth["objects"][self.object]
         self.rest_position = np.asarray(rest["position"], dtype=float)
-        self.detector = SuccessDetector.for_task(task, rest["position"], rest["quaternion_xyzw"])
+        self.detector = SuccessDetector.for_task(task, rest["position"], rest["quaternion_xyzw"], self.object)
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
 
@@ -70,7 +71,7 @@ class GroundTruthWatcher:
 
     def sample(self):
         truth = self.bus.query(self.bus.keys.sim_ground_truth, timeout=10)
-        obj = truth["objects"][self.spec.object]
+        obj = truth["objects"][self.object]
         if self.on_sample is not None:
             self.on_sample(truth["time"], obj["position"], obj["quaternion_xyzw"])
         return self.detector.update(truth["time"], obj["position"], obj["quaternion_xyzw"])
@@ -177,7 +178,7 @@ def run_episode(bus, policy, task: str, split: str, seed: int, recorder=None, re
             outcome = "success" if truth.success else f"FAILED at {failed_stage}: {result.get('error')}"
             try:
                 recording = str(recorder.write(Path(recordings) / f"seed-{seed}.rrd", f"{task}-{split}-seed-{seed}",
-                                               task_spec(task).object, policy, outcome, truth))
+                                               watcher.object, policy, outcome, truth))
             except OSError as exc:   # a full disk costs the recording, not the evaluation
                 log.warning("could not write the recording of seed %d: %s", seed, exc)
     return {"seed": seed, "success": bool(truth.success), "supervisor_success": bool(result.get("success")),

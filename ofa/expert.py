@@ -139,9 +139,11 @@ def _pose_path(T_a: np.ndarray, T_b: np.ndarray, n: int, via_offset=None) -> lis
 class Expert:
     """Plans one demonstration for a placed object; all randomness comes from ``rng``."""
 
-    def __init__(self, task: str, rng: np.random.Generator, programs: dict[str, Program] | None = None):
+    def __init__(self, task: str, rng: np.random.Generator, programs: dict[str, Program] | None = None,
+                 obj: str | None = None):
+        """``obj``: the instance on the table (``scene.target.name``; None: the kind's default)."""
         self.task = task_spec(task)
-        self.object = load_catalog().get(self.task.object)
+        self.object = load_catalog().get(obj or self.task.object)
         self.program = (programs or load_programs())[self.object.category]
         self.lift = manipulation_lift(self.object.category)  # world vector the hand lifts by
         self.rng = rng

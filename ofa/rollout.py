@@ -50,12 +50,14 @@ class LocalRobot:
         self.controller.run_servo(msg, last, self.step)
 
 
-def planner_pre_manipulation(planner, world: SimWorld, task: str, T_object: np.ndarray) -> PreManipulation:
-    """T_m as the planner service would choose it: from this camera view, by collision-free IK."""
+def planner_pre_manipulation(planner, world: SimWorld, task: str, T_object: np.ndarray,
+                             name: str | None = None) -> PreManipulation:
+    """T_m as the planner service would choose it: from this camera view, by collision-free IK.
+    ``name``: the instance on the table (None: the task kind's default)."""
     from services.planner.core import ObjectGoal
 
     spec = task_spec(task)
-    obj = load_catalog().get(spec.object)
+    obj = load_catalog().get(name or spec.object)
     image = world.render_camera("left")
     q = world.joint_state()[0]
     planner.update_obstacles(CameraFrame("left", 0, world.time, image.rgb, image.depth, image.K, image.T_world_camera), q)
@@ -86,16 +88,17 @@ def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in",
     """Reset, plan and execute one demonstration; returns success and what happened. With a
     ``planner`` (services.planner.core.Planner), T_m is the planner's choice, as in ``ofa
     collect`` and at run time. ``programs`` overrides the demonstrator's (ofa/data/expert.json)."""
-    world.reset(make_scene(task, split, seed, placement))
+    scene = make_scene(task, split, seed, placement)
+    world.reset(scene)
     robot = LocalRobot(world)
     rng = np.random.default_rng([seed, 0xE4])
-    expert = Expert(task, rng, programs)
+    expert = Expert(task, rng, programs, obj=scene.target.name)
     gt = world.object_poses()[expert.object.name]
     T_object = transform_from_pose(gt["position"], gt["quaternion_xyzw"])
-    pm = planner_pre_manipulation(planner, world, task, T_object) if planner is not None else None
+    pm = planner_pre_manipulation(planner, world, task, T_object, expert.object.name) if planner is not None else None
     paths = planner_paths(planner, expert.object.name, T_object) if planner is not None else None
     steps, pm = expert.plan(T_object, world.joint_state()[0], robot.kinematics, pm, paths)
-    detector = SuccessDetector.for_task(task, gt["position"], gt["quaternion_xyzw"])
+    detector = SuccessDetector.for_task(task, gt["position"], gt["quaternion_xyzw"], expert.object.name)
     status = None
     for k, step in enumerate(steps):
         if on_step:
@@ -103,7 +106,7 @@ def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in",
         robot.servo(step, pm.sides)
         obj = world.object_poses()[expert.object.name]
         status = detector.update(world.time, obj["position"], obj["quaternion_xyzw"])
-    return {"task": task, "seed": seed, "success": status.success, "status": status.to_json(),
+    return {"task": task, "seed": seed, "object": expert.object.name, "success": status.success, "status": status.to_json(),
             "steps": len(steps), "pre_manipulation": pm.name, "turn_deg": round(float(np.degrees(pm.turn)), 3), "ik_error": robot.controller.last_error,
             "sides": list(pm.sides), "hands": task_spec(task).hands}
 

@@ -57,11 +57,12 @@ class SuccessDetector:
         self.last = SuccessStatus(False, False, 0.0, 0.0, 0.0)
 
     @classmethod
-    def for_task(cls, task: str, rest_position, rest_quat_xyzw=UPRIGHT) -> "SuccessDetector":
+    def for_task(cls, task: str, rest_position, rest_quat_xyzw=UPRIGHT, obj: str | None = None) -> "SuccessDetector":
+        """``obj``: the instance on the table (``scene.target.name``; None: the kind's default)."""
         from shared.objects.catalog import load_catalog
 
         spec = task_spec(task)
-        return cls(spec.success, rest_position, rest_quat_xyzw, load_catalog().get(spec.object).hull_points)
+        return cls(spec.success, rest_position, rest_quat_xyzw, load_catalog().get(obj or spec.object).hull_points)
 
     def lowest_point(self, position, quat_xyzw) -> float:
         """World height of the object's lowest point at this pose."""

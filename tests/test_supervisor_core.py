@@ -284,3 +284,74 @@ def test_an_abort_overtaking_the_execute_request_still_leaves_the_robot_holding(
     time.sleep(1.0)  # long past the trajectory's arrival
     assert result.get("aborted") and "aborted during MOVE" in result["error"]
     assert ports.robot_mode == "holding" and ports.held >= 2
+
+
+class InstancePorts(ScriptedPorts):
+    """Perception finds the instance the words fit (a tall red cup) and says which; every later
+    call records the object it was asked about."""
+
+    def __init__(self):
+        super().__init__()
+        self.asked = []
+
+    def locate(self, obj):
+        self.asked.append(("locate", obj))
+        return self._call("locate", {"object": "cup_tall", "confidence": 0.9})
+
+    def pose(self, obj, track=False):
+        self.asked.append(("pose", obj))
+        return super().pose(obj, track)
+
+    def pre_manipulation(self, obj, pose, hands):
+        self.asked.append(("pre_manipulation", obj))
+        return super().pre_manipulation(obj, pose, hands)
+
+    def plan(self, goal):
+        self.asked.append(("plan", goal["object"]))
+        return super().plan(goal)
+
+    def manipulate(self, request, timeout_s):
+        self.asked.append(("manipulate", request["object"]))
+        return super().manipulate(request, timeout_s)
+
+
+@pytest.mark.parametrize("body, words", [
+    ({"instruction": "grasp the red cup"}, "red cup"),
+    ({"task": "grasp_cup"}, "cup"),                       # a task alone: any instance of its kind
+])
+def test_perception_is_asked_for_the_words_and_the_instance_it_found_is_used_after(body, words):
+    ports = InstancePorts()
+    seen = {}
+
+    def verify(request, pose, manip, ports_):
+        seen["instance"] = request.instance
+        return perception_saw(0.08)(request, pose, manip, ports_)
+
+    _, result, _ = run(ports, body, verify)
+    assert result["success"] and result["object"] == "cup_tall"
+    assert ports.asked == [("locate", words), ("pose", "cup_tall"), ("pre_manipulation", "cup_tall"),
+                           ("plan", "cup_tall"), ("manipulate", "cup_tall")]
+    assert seen["instance"] == "cup_tall"
+
+
+def test_an_ambiguous_locate_fails_at_once_naming_the_candidates():
+    ports = ScriptedPorts()
+
+    def ambiguous(obj):
+        ports.calls.append("locate")
+        raise OfaError("2 cups are in view: cup (blue) at [0.50, -0.20, 0.75]; cup_wide (green, wide, short) at "
+                       "[0.50, 0.00, 0.75]; say which", code="ambiguous")
+    ports.locate = ambiguous
+    _, result, _ = run(ports, {"instruction": "grasp the cup"})
+    assert not result["ok"] and result["failed_stage"] == "LOCATE"
+    assert ports.calls.count("locate") == 1                 # no retry: asking again cannot tell them apart
+    assert "cup_wide (green, wide, short)" in result["error"] and "(ambiguous)" in result["error"]
+
+
+def test_an_instruction_by_kind_names_the_kind_and_its_instances_when_unknown():
+    assert parse_request({"instruction": "catch the plush toy"}).task.name == "catch_loopy"
+    assert parse_request({"instruction": "catch the plush toy"}).words == "plush toy"
+    with pytest.raises(RequestError) as err:
+        parse_request({"instruction": "grasp the vase"})
+    assert err.value.details["known_objects"][:2] == ["cup", "mug"]
+    assert err.value.details["instances"]["cup"]["cup_tall"] == ["red", "tall"]

@@ -16,12 +16,11 @@ import pytest
 from services.supervisor.core import parse_request
 from services.supervisor.node import PoseSampler, SimWasReset, verify_from_samples
 from shared.errors import OfaError
-from shared.objects.scenes import EVAL_SEED, make_scene, task_spec
+from shared.objects.scenes import EVAL_SEED, make_scene
 
 
 def rest_pose(task: str) -> dict:
-    spec = task_spec(task)
-    obj = next(o for o in make_scene(task, "in", EVAL_SEED).to_json()["objects"] if o["name"] == spec.object)
+    obj = next(o for o in make_scene(task, "in", EVAL_SEED).to_json()["objects"] if o["role"] == "target")
     return {"position": obj["position"], "quaternion_xyzw": obj["quaternion_xyzw"]}
 
 

@@ -30,7 +30,7 @@ from shared.config import CAMERA_HZ, PHYSICS_HZ
 from shared.geometry import rotation_angle, transform_from_pose
 from shared.messages import CameraFrame
 from shared.objects.catalog import load_catalog
-from shared.objects.scenes import SPLITS, make_scene, tasks
+from shared.objects.scenes import SPLITS, make_scene, task_spec, tasks
 from shared.robot.description import initial_configuration
 
 SETTLE_STEPS = PHYSICS_HZ // 4   # 0.25 s of physics: objects come to rest as they would on a real table
@@ -47,14 +47,26 @@ class Capture:
     split: str
     seed: int
     target: str
+    # object name -> the pose as the nominal camera sees it: where the object would be if the
+    # camera were where the frame says (T_nominal inv(T_true) T). A perception that reads the
+    # frame's T_world_camera cannot do better than this; truth - truth_nominal is the head
+    # camera's calibration error at the object.
+    truth_nominal: dict | None = None
 
 
 class SimRig:
     """The sim service's own world (``services.sim.world.SimWorld``: the floor, the robot at its
-    initial pose, the scene, the same renderer), so the benchmark sees what the service sees."""
+    initial pose, the scene, the same renderer and head-camera sensor), so the benchmark sees
+    what the service sees.
 
-    def __init__(self, width: int = 640, height: int = 360):
-        self.world = SimWorld(camera_size=(width, height))
+    ``sensor`` "zed2" (twin revision 3: stereo depth with holes, flying pixels and noise ∝ z²,
+    RGB exposure, white balance and noise) or "ideal" (a perfect render); ``calibration``
+    "drawn" (the head camera's true pose off the nominal one by a per-scene error) or "exact".
+    The default, ideal and exact, is the twin of revisions 1-2."""
+
+    def __init__(self, width: int = 640, height: int = 360, sensor: str = "ideal", calibration: str = "exact"):
+        self.sensor, self.calibration = sensor, calibration
+        self.world = SimWorld(camera_size=(width, height), sensor=sensor, calibration=calibration)
         self.q = initial_configuration()
         self._seq = 0
 
@@ -77,11 +89,15 @@ class SimRig:
         self.world.step(settle)
         truth = {name: transform_from_pose(pose["position"], pose["quaternion_xyzw"])
                  for name, pose in self.world.object_poses().items()}
-        image = self.world.render_camera("left")
         self._seq += 1
+        image = self.world.render_camera("left", seq=self._seq)
+        nominal, true = self.world.camera_poses("left")
+        seen = nominal @ np.linalg.inv(true)
+        truth_nominal = {name: seen @ T for name, T in truth.items()}
         frame = CameraFrame(camera="left", seq=self._seq, stamp=self._seq / CAMERA_HZ, rgb=image.rgb,
                             depth=image.depth, K=image.K.copy(), T_world_camera=image.T_world_camera.copy())
-        return Capture(frame, self.world.joint_state()[0], truth, task, split, seed, scene.target.name)
+        return Capture(frame, self.world.joint_state()[0], truth, task, split, seed, scene.target.name,
+                       truth_nominal)
 
 
 # --- metrics ------------------------------------------------------------------------------------
@@ -142,9 +158,10 @@ def run_queries(scenes: int, seed: int, perception=None, width: int = 640, heigh
                             cap = rig.capture(task, split, s, without=(cap.target,))
                         elif query == "other":   # another task's object, never in this scene
                             names = [t.object for t in tasks().values()]
-                            wanted = names[(names.index(cap.target) + 1 + s) % len(names)]
-                            if wanted == cap.target:
-                                wanted = names[(names.index(cap.target) + 1) % len(names)]
+                            here = [t.object for t in tasks().values()].index(task_spec(task).object)
+                            wanted = names[(here + 1 + s) % len(names)]
+                            if wanted == task_spec(task).object:
+                                wanted = names[(here + 1) % len(names)]
                         record = {"task": task, "split": split, "seed": s, "object": wanted,
                                   "present": query == "present", "query": query}
                         removed = query != "present"

@@ -95,6 +95,8 @@ def object_goal(data: dict) -> ObjectGoal:
             spec = task_spec(str(data["task"]))
         except ValueError as error:
             raise RequestError(str(error), code="bad_request") from None
+        # the kind's default instance stands in for the object unless "object" names the one on
+        # the table (every instance of a kind has its category, so the same offsets)
         name, hands = spec.object, spec.hands
     if data.get("object") is not None:
         if not isinstance(data["object"], str):
@@ -104,6 +106,9 @@ def object_goal(data: dict) -> ObjectGoal:
             name = catalog.get(data["object"]).name
         except UnknownObjectError as error:
             raise RequestError(str(error), code="unknown_object") from None
+        if "task" in data and catalog.get(name).kind != spec.kind:
+            raise RequestError(f"object {name!r} is not a {spec.kind}, the kind of task {spec.name}",
+                               code="bad_request")
     category = data.get("category")
     if category is None:
         if name is None:

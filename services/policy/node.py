@@ -48,6 +48,7 @@ from shared.errors import OfaError, RequestError
 from shared.geometry import transform_from_pose
 from shared.messages import ActionChunk, RobotState, ServoTarget
 from shared.observer import Observer
+from shared.objects.catalog import load_catalog
 from shared.objects.scenes import task_spec, tasks
 from shared.pre_manipulation import PreManipulationError, checked_hand_shape
 from shared.robot import description as d
@@ -228,10 +229,11 @@ class PolicyNode(Service):
         if task not in self.policies:
             raise RequestError(no_policy_message(task, self.registry), code="no_policy", task=task,
                                train=train_command(task), policies=list(self.registry))
-        expected = task_spec(task).object
-        if body["object"] is not None and body["object"] != expected:
-            raise RequestError(f"policy/run: object {body['object']!r} is not the object of task {task} "
-                               f"({expected!r})", field="object")
+        kind = task_spec(task).kind   # a task's policy handles any instance of its kind
+        if body["object"] is not None and (body["object"] not in load_catalog()
+                                           or load_catalog().get(body["object"]).kind != kind):
+            raise RequestError(f"policy/run: object {body['object']!r} is not a {kind}, the kind of task {task} "
+                               f"({', '.join(task_spec(task).instances())})", field="object")
         if not self.busy.acquire(blocking=False):
             raise RequestError("a policy run is already in progress", code="busy")
         try:

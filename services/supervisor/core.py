@@ -25,7 +25,7 @@ from typing import Any, Callable, Protocol
 from services.policy.registry import no_policy_message
 from shared.errors import OfaError, RequestError
 from shared.objects.catalog import load_catalog
-from shared.objects.scenes import TaskSpec, task_for_instruction, task_spec, tasks
+from shared.objects.scenes import TaskSpec, resolve_instruction, task_spec, tasks
 from shared.requests import check_fields
 
 RETRY_PAUSE_S = 0.5
@@ -93,12 +93,22 @@ class Ports(Protocol):
 
 @dataclass
 class TaskRequest:
+    """``words``: what perception is asked to find ("red cup", "plush toy"; a task alone: its
+    kind). ``instance``: the catalog instance perception found (LOCATE's reply "object"), which
+    the later stages, the policy and VERIFY use."""
+
     task: TaskSpec
     timeout_s: float
+    words: str = ""
+    instance: str | None = None
+
+    def __post_init__(self):
+        self.words = self.words or self.task.kind
 
     @property
     def object(self) -> str:
-        return self.task.object
+        """The located instance; before LOCATE, the words to look for."""
+        return self.instance or self.words
 
 
 def parse_request(body: Any, default_timeout_s: float = 300.0) -> TaskRequest:
@@ -111,20 +121,22 @@ def parse_request(body: Any, default_timeout_s: float = 300.0) -> TaskRequest:
         name = body["task"]
         if not isinstance(name, str) or name not in tasks():
             raise RequestError(f"unknown task {name!r}", code="unknown_task", known=sorted(tasks()))
-        return TaskRequest(task_spec(name), float(timeout))
+        return TaskRequest(task_spec(name), float(timeout))   # any instance of its kind
     instruction = body.get("instruction")
     if not isinstance(instruction, str) or not instruction.strip():
         raise RequestError('the request needs {"instruction": "..."} or {"task": "..."}')
     if len(instruction) > 500:
         raise RequestError("the instruction is longer than 500 characters")
     try:
-        return TaskRequest(task_for_instruction(instruction), float(timeout))
+        spec, words = resolve_instruction(instruction)
+        return TaskRequest(spec, float(timeout), words)
     except ValueError:
         catalog = load_catalog()
-        known = sorted(task_spec(t).object for t in tasks())
+        known = [task_spec(t).kind for t in tasks()]
         raise RequestError(f"the instruction {instruction!r} names no known object", code="unknown_object",
                            known_objects=known,
-                           aliases={o: list(catalog.get(o).aliases) for o in known},
+                           aliases={k: list(catalog.kind_aliases.get(k, ())) for k in known},
+                           instances={k: {o.name: list(o.looks) for o in catalog.instances(k)} for k in known},
                            instructions=[task_spec(t).instruction for t in sorted(tasks())]) from None
 
 
@@ -178,8 +190,8 @@ class TaskRunner:
 
     # ------------------------------------------------------------------ the stages
     def run(self) -> dict:
-        obj, hands = self.request.object, list(self.request.task.hands)
-        result = {"ok": False, "success": False, "task": self.request.task.name, "object": obj, "error": None}
+        words, hands = self.request.words, list(self.request.task.hands)
+        result = {"ok": False, "success": False, "task": self.request.task.name, "object": words, "error": None}
         started = False                 # a stage has begun: something may have moved
         try:
             policy = self.check_policy()
@@ -187,7 +199,11 @@ class TaskRunner:
             if self.plan_arrival is None:
                 self.plan_arrival = policy.get("start") != "initial"
             started = True
-            self.stage("LOCATE", lambda: self.ports.locate(obj), describe=lambda r: f"found {obj} (confidence {r.get('confidence', r.get('score', 0)):.2f})")
+            located = self.stage("LOCATE", lambda: self.ports.locate(words),
+                                 describe=lambda r: f"found {r.get('object', words)} (confidence {r.get('confidence', r.get('score', 0)):.2f})")
+            # from here on the instance perception found: its model for the pose, the planner, the policy
+            obj = self.request.instance = self._instance(located)
+            result["object"] = obj
             pose = self.stage("POSE", lambda: self.ports.pose(obj), describe=lambda r: f"score {r.get('score', 0):.2f}")
             result["pose"] = {k: pose[k] for k in ("position", "quaternion_xyzw", "score") if k in pose}
             target = None
@@ -219,6 +235,14 @@ class TaskRunner:
         self.progress("DONE" if result["success"] else ("ABORTED" if result.get("aborted") else "FAILED"),
                       result.get("error") or "success", self.elapsed())
         return result
+
+    def _instance(self, located: dict) -> str:
+        """The instance LOCATE found: its reply's "object"; a reply without one, the instance the
+        words name (the kind's default for a kind)."""
+        name = located.get("object") if isinstance(located, dict) else None
+        if isinstance(name, str) and name:
+            return name
+        return load_catalog().get(self.request.words).name
 
     def check_policy(self) -> dict:
         """The task's entry in the policy service's registry; no entry, or no policy service to
@@ -284,7 +308,7 @@ class TaskRunner:
                     dead = self._await_death(policy.needs)
                     if dead:
                         self._fail(name, start, f"the {dead} service died during {name}", attempt)
-                if exc.code in ("unknown_object", "bad_request", "unsafe_command", "estopped", "no_policy",
+                if exc.code in ("unknown_object", "ambiguous", "bad_request", "unsafe_command", "estopped", "no_policy",
                                 "sim_reset"):
                     break  # retrying cannot help
                 time.sleep(RETRY_PAUSE_S)  # e.g. a restarted service waiting for its first frame

@@ -1,8 +1,9 @@
 """The supervisor service: one task at a time, triggered by a Zenoh query.
 
-``ofa/<robot>/supervisor/task`` takes ``{"instruction": "grasp the cup"}`` or
+``ofa/<robot>/supervisor/task`` takes ``{"instruction": "grasp the red cup"}`` or
 ``{"task": "grasp_cup"}`` (optional ``"timeout_s"``) and replies, when the task is over, with
-``{"ok", "success", "task", "object", "stages": [{"name", "ok", "ms", "detail"}], "error",
+``{"ok", "success", "task", "object" (the instance perception located for the instruction's
+object words, or for the task's kind), "stages": [{"name", "ok", "ms", "detail"}], "error",
 "recording"}``. A second request while a task runs gets a ``busy`` error; ``supervisor/abort``
 stops the running task (the robot holds). Progress goes out on ``supervisor/status``.
 
@@ -149,7 +150,8 @@ def verify_from_samples(request, rest_pose: dict, samples: list, rewinds: list |
         raise SimWasReset(f"the sim was reset after the object's pose was taken (at {float(rest_t):.3f} s; the "
                           f"manipulation's first look is at {samples[0][0]:.3f} s): the task cannot be judged",
                           from_s=float(rest_t), to_s=samples[0][0])
-    detector = SuccessDetector.for_task(request.task.name, rest_pose["position"], rest_pose["quaternion_xyzw"])
+    detector = SuccessDetector.for_task(request.task.name, rest_pose["position"], rest_pose["quaternion_xyzw"],
+                                        request.instance)
     status = None
     for t, position, quat in samples:
         status = detector.update(t, position, quat)
@@ -221,7 +223,7 @@ class SupervisorNode(Service):
         original_manipulate = self.ports.manipulate
 
         def manipulate_and_sample(body, timeout_s):
-            with PoseSampler(self.ports, request.object) as sampler:
+            with PoseSampler(self.ports, request.object) as sampler:   # the instance LOCATE found
                 result = original_manipulate(body, timeout_s)
                 time.sleep(0.3)  # one more look after the last step
             samples_box["samples"] = sampler.samples

@@ -387,6 +387,17 @@ class Scene:
         return scene
 
 
+def target_name(ground_truth: dict, default: str | None = None) -> str:
+    """The target instance of the scene in a ``sim/ground_truth`` reply (its "scene"); a reply
+    without the scene gives `default`."""
+    scene = ground_truth.get("scene")
+    if not scene:
+        if default is None:
+            raise ValueError("the ground truth does not say which scene is loaded")
+        return default
+    return next(o["name"] for o in scene["objects"] if o["role"] == "target")
+
+
 def _finite(values, count: int, what: str) -> tuple[float, ...]:
     try:
         out = tuple(float(v) for v in values)
