@@ -47,26 +47,14 @@ class Capture:
     split: str
     seed: int
     target: str
-    # object name -> the pose as the nominal camera sees it: where the object would be if the
-    # camera were where the frame says (T_nominal inv(T_true) T). A perception that reads the
-    # frame's T_world_camera cannot do better than this; truth - truth_nominal is the head
-    # camera's calibration error at the object.
-    truth_nominal: dict | None = None
 
 
 class SimRig:
     """The sim service's own world (``services.sim.world.SimWorld``: the floor, the robot at its
-    initial pose, the scene, the same renderer and head-camera sensor), so the benchmark sees
-    what the service sees.
+    initial pose, the scene, the same renderer), so the benchmark sees what the service sees."""
 
-    ``sensor`` "zed2" (twin revision 3: stereo depth with holes, flying pixels and noise ∝ z²,
-    RGB exposure, white balance and noise) or "ideal" (a perfect render); ``calibration``
-    "drawn" (the head camera's true pose off the nominal one by a per-scene error) or "exact".
-    The default, ideal and exact, is the twin of revisions 1-2."""
-
-    def __init__(self, width: int = 640, height: int = 360, sensor: str = "ideal", calibration: str = "exact"):
-        self.sensor, self.calibration = sensor, calibration
-        self.world = SimWorld(camera_size=(width, height), sensor=sensor, calibration=calibration)
+    def __init__(self, width: int = 640, height: int = 360):
+        self.world = SimWorld(camera_size=(width, height))
         self.q = initial_configuration()
         self._seq = 0
 
@@ -89,15 +77,11 @@ class SimRig:
         self.world.step(settle)
         truth = {name: transform_from_pose(pose["position"], pose["quaternion_xyzw"])
                  for name, pose in self.world.object_poses().items()}
+        image = self.world.render_camera("left")
         self._seq += 1
-        image = self.world.render_camera("left", seq=self._seq)
-        nominal, true = self.world.camera_poses("left")
-        seen = nominal @ np.linalg.inv(true)
-        truth_nominal = {name: seen @ T for name, T in truth.items()}
         frame = CameraFrame(camera="left", seq=self._seq, stamp=self._seq / CAMERA_HZ, rgb=image.rgb,
                             depth=image.depth, K=image.K.copy(), T_world_camera=image.T_world_camera.copy())
-        return Capture(frame, self.world.joint_state()[0], truth, task, split, seed, scene.target.name,
-                       truth_nominal)
+        return Capture(frame, self.world.joint_state()[0], truth, task, split, seed, scene.target.name)
 
 
 # --- metrics ------------------------------------------------------------------------------------
