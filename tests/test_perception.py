@@ -11,11 +11,18 @@ import pytest
 
 from ofa.bench.perception import SimRig, pose_errors
 from services.perception.backends import BackendUnavailable, load_backend
-from services.perception.core import ObjectNotFound, Perception, UnknownObject
+from services.perception.core import AmbiguousObject, ObjectNotFound, Perception, UnknownObject
 from services.perception.models import object_model
 from services.perception.robot import RobotMask
 from shared.objects.catalog import load_catalog
-from shared.objects.scenes import tasks
+from shared.objects.scenes import make_scene, task_spec, tasks
+
+
+def as_before(task: str, split: str, seed: int) -> dict:
+    """A placement that puts the task kind's default instance where the scene draws its target:
+    the scene these tests were written for (before scenes drew among a kind's instances)."""
+    target = make_scene(task, split, seed).target
+    return {task_spec(task).object: {"xy": list(target.position[:2]), "yaw": target.yaw}}
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +60,9 @@ SCENES = [("grasp_cup", "background", 1), ("take_mug", "position", 0), ("hold_sc
 
 @pytest.mark.parametrize("task,split,seed", SCENES)
 def test_pose_within_tolerance_on_every_task(rig, perception, task, split, seed):
-    capture = rig.capture(task, split, seed)
-    detection = perception.pose(capture.frame, capture.target, capture.joints)
+    capture = rig.capture(task, split, seed, placement=as_before(task, split, seed))
+    detection = perception.pose(capture.frame, capture.target, capture.joints, instance=True)
+    assert detection.object == capture.target
     errors = pose_errors(capture.target, detection.T_world_object, capture.truth[capture.target])
     assert errors["add_sym"] < 0.1 * errors["diameter"]
     assert errors["translation"] < 0.005
@@ -77,7 +85,7 @@ def test_mug_handle_side_is_right(rig, perception, yaw_deg):
 
 def test_not_found_when_the_object_is_removed(rig, perception):
     present = rig.capture("grasp_cup", "background", 1)
-    capture = rig.capture("grasp_cup", "background", 1, without=("cup",))
+    capture = rig.capture("grasp_cup", "background", 1, without=(present.target,))
     assert len(capture.truth) >= 1           # the distractors are still there
     with pytest.raises(ObjectNotFound) as error:
         perception.locate(capture.frame, "cup", capture.joints)
@@ -85,6 +93,34 @@ def test_not_found_when_the_object_is_removed(rig, perception):
     # asking for an object that was never in the scene is the same answer
     with pytest.raises(ObjectNotFound):
         perception.locate(present.frame, "scanner", present.joints)
+
+
+def test_words_that_fit_two_cups_in_view_are_ambiguous_and_the_error_lists_them(rig, perception):
+    """Two cups on the table: "cup" fits both, so perception names each (instance, looks,
+    position) for the user to choose; looks that fit one of them find that one."""
+    capture = rig.capture("grasp_cup", "in", 0, placement={"cup": {"xy": [0.48, -0.22], "yaw": 0.0},
+                                                           "cup_wide": {"xy": [0.50, 0.02], "yaw": 0.0}})
+    with pytest.raises(AmbiguousObject) as error:
+        perception.locate(capture.frame, "the cup", capture.joints)
+    assert error.value.code == "ambiguous"
+    candidates = {c["object"]: c for c in error.value.details["candidates"]}
+    assert set(candidates) == {"cup", "cup_wide"}
+    assert candidates["cup_wide"]["looks"] == ["green", "wide", "short"]
+    assert np.allclose(candidates["cup"]["position"][:2], [0.48, -0.22], atol=0.01)
+    assert "cup_wide (green, wide, short) at" in str(error.value) and "cup (blue) at" in str(error.value)
+    green = perception.locate(capture.frame, "the green cup", capture.joints)
+    assert green.object == "cup_wide"
+    assert np.allclose(green.T_world_object[:2, 3], [0.50, 0.02], atol=0.005)
+    blue = perception.pose(capture.frame, "cup", capture.joints, instance=True)   # that instance only
+    assert blue.object == "cup" and np.allclose(blue.T_world_object[:2, 3], [0.48, -0.22], atol=0.005)
+    with pytest.raises(ObjectNotFound):
+        perception.locate(capture.frame, "the red cup", capture.joints)
+
+
+def test_a_kind_finds_whichever_instance_is_on_the_table(rig, perception):
+    capture = rig.capture("catch_loopy", "instance", 1000)        # the held-out plush
+    detection = perception.locate(capture.frame, "plush toy", capture.joints)
+    assert detection.object == capture.target == "plush_bunny"
 
 
 def test_unknown_names_are_rejected_with_the_known_ones(rig, perception):
@@ -96,7 +132,7 @@ def test_unknown_names_are_rejected_with_the_known_ones(rig, perception):
 
 
 def test_robot_points_are_never_objects(rig, perception):
-    capture = rig.capture("grasp_cup", "in", 0, without=("cup",))
+    capture = rig.capture("grasp_cup", "in", 0, without=(make_scene("grasp_cup", "in", 0).target.name,))
     scene = perception.segment(capture.frame, capture.joints)
     assert scene.robot.sum() > 1000          # the arms and hands are in view
     assert not scene.segments                # and nothing of them is left to segment
@@ -106,7 +142,7 @@ def test_robot_points_are_never_objects(rig, perception):
 
 
 def test_tracking_refines_from_the_last_pose(rig, perception):
-    capture = rig.capture("hold_scanner", "in", 0)
+    capture = rig.capture("hold_scanner", "in", 0, placement=as_before("hold_scanner", "in", 0))
     truth = capture.truth["scanner"]
     start = truth.copy()
     start[:3, 3] += [0.01, -0.008, 0.005]   # the last pose, a little off
@@ -137,7 +173,8 @@ def test_a_pinched_object_is_tracked_through_the_lift_between_two_sightings(perc
                                        transform_from_pose(toy["position"], toy["quaternion_xyzw"]))
 
     try:
-        assert run_expert_episode(world, "pinch_toy", 0, on_step=on_step)["success"]
+        assert run_expert_episode(world, "pinch_toy", 0, on_step=on_step,
+                                  placement=as_before("pinch_toy", "in", 0))["success"]
     finally:
         world.close()
     (_, joints_then, T_then), (frame, joints_now, T_now) = sightings["close"], sightings["hold"]
@@ -184,7 +221,7 @@ def test_learned_backend_interface_with_a_tiny_random_model(tmp_path, rig, perce
     torch.jit.script(TinySegmenter()).save(str(tmp_path / "segmenter.pt"))
     (tmp_path / "backend.json").write_text(json.dumps({"kind": "torchscript", "model": "segmenter.pt"}))
     backend = load_backend(tmp_path)
-    capture = rig.capture("hold_scanner", "in", 0)
+    capture = rig.capture("hold_scanner", "in", 0, placement=as_before("hold_scanner", "in", 0))
     proposals = backend.propose(capture.frame.rgb, "scanner")
     assert proposals and proposals[0].mask.shape == capture.frame.depth.shape
     assert proposals[0].score == pytest.approx(1 / (1 + math.exp(-0.3)), abs=1e-6)

@@ -12,6 +12,7 @@ from ofa.bench.perception import SimRig, pose_errors
 from services.perception.node import PerceptionConfig, PerceptionNode
 from shared.errors import RemoteError
 from shared.geometry import transform_from_pose
+from shared.objects.scenes import make_scene
 from tests.conftest import robot_state_at
 from tests.test_bus import stream_until, wait_for
 
@@ -19,7 +20,11 @@ from tests.test_bus import stream_until, wait_for
 @pytest.fixture(scope="module")
 def captures():
     with SimRig() as rig:
-        yield rig.capture("hold_scanner", "in", 0), rig.capture("hold_scanner", "in", 0, without=("scanner",))
+        # the black scanner where the scene draws its target (seed 0 draws the yellow one)
+        target = make_scene("hold_scanner", "in", 0).target
+        placement = {"scanner": {"xy": list(target.position[:2]), "yaw": target.yaw}}
+        yield (rig.capture("hold_scanner", "in", 0, placement=placement),
+               rig.capture("hold_scanner", "in", 0, placement=placement, without=("scanner",)))
 
 
 @pytest.fixture
@@ -57,14 +62,14 @@ def test_node_answers_locate_and_pose_through_the_router(node, bus, captures):
     assert sum(located["mask"]["rle"]["counts"]) == present.frame.width * present.frame.height
     assert got.wait(5) and detections[0]["object"] == "scanner"
 
-    tracked = bus.query(keys.perception_pose, {"object": "scanner", "track": True}, timeout=20)
+    tracked = bus.query(keys.perception_pose, {"object": "scanner", "track": True, "instance": True}, timeout=20)
     assert np.allclose(tracked["position"], reply["position"], atol=0.003) and tracked["tracked"]
     # a sim reset rewinds the clock: a frame older than the tracked pose's is another scene,
     # so the pose is estimated afresh instead of refined from a pose of the old one
     rewound = dataclasses.replace(present.frame, stamp=present.frame.stamp - 1.0, seq=present.frame.seq + 1)
     assert stream_until(bus, [(keys.camera("left"), rewound)],
                          lambda: node.health_details()["last_frame_seq"] == rewound.seq)
-    fresh = bus.query(keys.perception_pose, {"object": "scanner", "track": True}, timeout=20)
+    fresh = bus.query(keys.perception_pose, {"object": "scanner", "track": True, "instance": True}, timeout=20)
     assert not fresh["tracked"] and np.allclose(fresh["position"], reply["position"], atol=0.003)
     with pytest.raises(RemoteError, match="perception/pose: track must be true or false") as error:
         bus.query(keys.perception_pose, {"object": "scanner", "track": "yes"}, timeout=10)

@@ -1,12 +1,17 @@
 """The perception core: locate the named object in an RGB-D frame and estimate its 6D pose.
 
-Plain Python (no bus): `Perception.locate(frame, name)` and `Perception.pose(frame, name)`
+Plain Python (no bus): `Perception.locate(frame, words)` and `Perception.pose(frame, words)`
 take a camera frame (anything with rgb, depth, K, T_world_camera; `shared.messages.CameraFrame`
-on the bus) and return a `Detection`, or raise
+on the bus) and the words naming the object (an instance "cup_tall", a kind "cup", looks and a
+kind "red cup": `Catalog.resolve`), locate each instance the words fit (`locate_instance`, one
+CAD model), merge detections of one physical object (the most confident instance names it) and
+return the one `Detection` (its `object` is the instance), or raise
 
-- `UnknownObject` (code `unknown_object`) for a name the catalog does not know, listing the
-  known ones;
-- `ObjectNotFound` (code `not_found`) when no segment is the object with enough confidence.
+- `UnknownObject` (code `unknown_object`) for words the catalog does not know, listing the
+  known kinds;
+- `ObjectNotFound` (code `not_found`) when no segment is the object with enough confidence;
+- `AmbiguousObject` (code `ambiguous`) when the words fit two or more objects in view: its
+  `candidates` (instance, looks, position, confidence) tell the user what to say instead.
 
 Method (see docs/perception.md): tabletop segmentation (segmentation.py) with the robot's own
 points removed (robot.py), candidate segments gated by the model's size, then for each of the
@@ -45,6 +50,10 @@ class ObjectNotFound(OfaError):
     code = "not_found"
 
 
+class AmbiguousObject(OfaError):
+    code = "ambiguous"
+
+
 @dataclass(frozen=True)
 class PerceptionParams:
     segmentation: SegmentationParams = SegmentationParams()
@@ -54,6 +63,7 @@ class PerceptionParams:
     accept_confidence: float = 0.98 # a candidate this sure ends the search
     group_margin: float = 0.015     # m beyond the footprint radius that a segment may reach
     mask_distance: float = 0.01     # m: segment points this close to the fitted model are its mask
+    same_object_distance: float = 0.04  # m: detections of two instances this close are one object
 
 
 @dataclass
@@ -140,6 +150,13 @@ class Perception:
             raise UnknownObject(str(error), known=self.catalog.names()) from None
         return object_model(obj.name)
 
+    def resolve(self, words: str) -> list[str]:
+        """The instances the words fit (`Catalog.resolve`); UnknownObject lists the kinds."""
+        try:
+            return [o.name for o in self.catalog.resolve(str(words))]
+        except UnknownObjectError as error:
+            raise UnknownObject(str(error), known=self.catalog.kinds()) from None
+
     def warm_up(self, names=None) -> None:
         """Build the models (nearest-point grids) ahead of the first query."""
         for name in names or self.catalog.names("task"):
@@ -163,8 +180,46 @@ class Perception:
 
     # --- locate and pose ----------------------------------------------------------------------
 
-    def locate(self, frame, name: str, joints=None) -> Detection:
-        """The requested object's mask, box, confidence (and the pose fitted on the way)."""
+    def locate(self, frame, words: str, joints=None, instance: bool = False) -> Detection:
+        """The object the words name: each instance they fit is located with its model, and
+        detections of one physical object (centres closer than `same_object_distance`) count
+        once, as the most confident instance. One object: its detection; none: ObjectNotFound;
+        more: AmbiguousObject listing them. `instance`: the words are one instance's name
+        ("cup" is then that instance, not the kind)."""
+        names = [self.model(words).name] if instance else self.resolve(words)
+        if len(names) == 1:
+            return self.locate_instance(frame, names[0], joints)
+        t0 = time.perf_counter()
+        found: list[Detection] = []
+        misses = {}
+        for name in names:
+            try:
+                found.append(self.locate_instance(frame, name, joints))
+            except ObjectNotFound as error:
+                misses[name] = error.details.get("best_confidence")
+        objects: list[Detection] = []
+        for detection in sorted(found, key=lambda d: -d.confidence):
+            centre = detection.T_world_object[:2, 3]
+            if all(np.linalg.norm(centre - o.T_world_object[:2, 3]) >= self.params.same_object_distance
+                   for o in objects):
+                objects.append(detection)
+        if not objects:
+            raise ObjectNotFound(f"no {words} is in view (looked for {', '.join(names)})", object=str(words),
+                                 instances=names)
+        if len(objects) > 1:
+            candidates = [{"object": d.object, "looks": list(self.catalog.get(d.object).looks),
+                           "position": [round(float(x), 3) for x in d.T_world_object[:3, 3]],
+                           "confidence": round(float(d.confidence), 3)} for d in objects]
+            listed = "; ".join(f"{c['object']} ({', '.join(c['looks'])}) at {c['position']}" for c in candidates)
+            raise AmbiguousObject(f"{len(objects)} objects in view fit {words!r}: {listed}; say which "
+                                  f"(e.g. the {' '.join(candidates[0]['looks'][:1])} one)",
+                                  object=str(words), candidates=candidates)
+        best = objects[0]
+        best.timing_ms = {**best.timing_ms, "instances": (time.perf_counter() - t0) * 1e3}
+        return best
+
+    def locate_instance(self, frame, name: str, joints=None) -> Detection:
+        """One catalog instance's mask, box, confidence (and the pose fitted on the way)."""
         model = self.model(name)
         t0 = time.perf_counter()
         scene = self.segment(frame, joints)
@@ -235,10 +290,10 @@ class Perception:
         best.candidates = len(proposals)
         return best
 
-    def pose(self, frame, name: str, joints=None) -> Detection:
+    def pose(self, frame, words: str, joints=None, instance: bool = False) -> Detection:
         """The requested object's 6D pose (world): locate, whose identification already fits
         and refines the pose."""
-        return self.locate(frame, name, joints)
+        return self.locate(frame, words, joints, instance)
 
     def track(self, frame, name: str, T_last, joints=None, min_score: float = 0.5,
               joints_last=None) -> Detection:
@@ -261,7 +316,7 @@ class Perception:
             detection = self._track_from(model, frame, view, points, valid, T_start, joints, min_score, t0)
             if detection is not None:
                 return detection
-        detection = self.pose(frame, name, joints)
+        detection = self.pose(frame, name, joints, instance=True)
         detection.timing_ms["track_lost"] = (time.perf_counter() - t0) * 1e3
         return detection
 

@@ -3,16 +3,20 @@
 - subscribes to the head camera (`camera(<config.camera>)`, binary CameraFrame) and keeps the
   latest frame, and to `robot/state` for the joint positions that place the robot's own body
   (its points are removed before segmentation);
-- queryables `perception/locate` and `perception/pose`: JSON `{"object": "cup"}` in;
+- queryables `perception/locate` and `perception/pose`: JSON `{"object": "red cup"}` in (words:
+  an instance, a kind, looks and a kind; `"instance": true` when they are one instance's name);
   `{"object", "position", "quaternion_xyzw", "frame": "world", "score", "confidence",
   "timing_ms", "mask", "box_xyxy", "camera", "frame_seq", "stamp"}` out (locate's mask carries
-  the RLE). `{"object": ..., "track": true}` on pose refines the last pose of that object
-  instead of searching again (falls back to a search when the track is lost);
+  the RLE); "object" in the reply is the instance found. `{"object": ..., "track": true}` on
+  pose refines the last pose of that instance instead of searching again (falls back to a search
+  when the track is lost);
 - publishes every result on `perception/detection`;
 - Rerun: the image with the mask and box, the segmented points and the CAD model at the pose.
 
-Errors (reply_err JSON): `bad_request` (no "object"), `unknown_object` (with the known names),
-`no_frame` (no camera frame received yet), `not_found` (the object is not in view).
+Errors (reply_err JSON): `bad_request` (no "object"), `unknown_object` (with the known kinds),
+`no_frame` (no camera frame received yet), `not_found` (the object is not in view), `ambiguous`
+(the words fit two or more objects in view: `candidates` lists each one's instance, looks and
+position, so that the user can say which).
 
 Run: `python -m services.perception.node` (config section "perception", env OFA_PERCEPTION_*).
 """
@@ -110,9 +114,11 @@ class PerceptionNode(Service):
 
     @staticmethod
     def _parse(request: Request, kind: str) -> dict:
-        """``{"object": "cup"}`` (and for ``pose``, ``"track": true`` to refine the last pose)."""
+        """``{"object": "red cup"}`` (``"instance": true``: the object is one instance's name; for
+        ``pose``, ``"track": true`` to refine the last pose)."""
         fields = {"object": Field(str, required=True, check=lambda name: bool(name.strip()),
-                                  expect='a catalog object name, e.g. {"object": "cup"}')}
+                                  expect='words naming a catalog object, e.g. {"object": "red cup"}'),
+                  "instance": Field(bool, default=False)}
         if kind == "pose":
             fields["track"] = Field(bool, default=False)
         return parse_body(request.value, fields, f"perception/{kind}")
@@ -128,20 +134,22 @@ class PerceptionNode(Service):
     def _answer(self, request: Request, kind: str) -> dict:
         self.queries += 1
         body = self._parse(request, kind)
-        model = self.core.model(body["object"])             # UnknownObject before anything else
+        words, instance = body["object"], bool(body["instance"])
+        # UnknownObject before anything else
+        names = [self.core.model(words).name] if instance else self.core.resolve(words)
         frame, joints = self._inputs()
         t0 = time.perf_counter()
-        last = self._last.get(model.name)
+        last = self._last.get(names[0]) if len(names) == 1 else None
         # a frame older than the last pose's: the sim was reset, and that pose is of another scene
         want_track = bool(body.get("track")) and last is not None and frame.stamp >= last[2]
         if want_track:
             T_last, joints_then, _ = last
-            detection = self.core.track(frame, model.name, T_last, joints, joints_last=joints_then)
+            detection = self.core.track(frame, names[0], T_last, joints, joints_last=joints_then)
         elif kind == "locate":
-            detection = self.core.locate(frame, model.name, joints)
+            detection = self.core.locate(frame, words, joints, instance)
         else:
-            detection = self.core.pose(frame, model.name, joints)
-        self._last[model.name] = (detection.T_world_object, joints, float(frame.stamp))
+            detection = self.core.pose(frame, words, joints, instance)
+        self._last[detection.object] = (detection.T_world_object, joints, float(frame.stamp))
         result = self._result(detection, frame, kind, rle=kind == "locate")
         if kind == "pose":
             result["tracked"] = want_track

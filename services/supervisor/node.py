@@ -54,7 +54,9 @@ class BusPorts:
         return self.bus.query(self.keys.perception_locate, {"object": obj}, timeout=10.0)
 
     def pose(self, obj: str, track: bool = False) -> dict:
-        return self.bus.query(self.keys.perception_pose, {"object": obj, "track": track}, timeout=10.0)
+        # after LOCATE the object is the instance it found ("cup" then is that cup, not any cup)
+        return self.bus.query(self.keys.perception_pose, {"object": obj, "track": track, "instance": True},
+                              timeout=10.0)
 
     def pre_manipulation(self, obj: str, pose: dict, hands: list[str]) -> dict:
         request = {"object": obj, "position": pose["position"], "quaternion_xyzw": pose["quaternion_xyzw"],
