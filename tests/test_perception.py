@@ -163,7 +163,7 @@ def test_a_pinched_object_is_tracked_through_the_lift_between_two_sightings(perc
     from shared.geometry import transform_from_pose
     from shared.messages import CameraFrame
 
-    world, sightings = SimWorld(), {}
+    world, sightings = SimWorld(sensor="ideal", calibration="exact"), {}   # the revision-2 twin (see the figure below)
 
     def on_step(k, step, robot):
         if step.segment in ("close", "hold") and step.segment not in sightings:

@@ -7,9 +7,16 @@ perception core is asked to locate and pose the task's object; ground truth is t
 pose the sim reports. Two more queries per scene must answer "not found": the same object
 with it removed from the table, and another task's object that is not in the scene.
 
+Each sensor runs the same scenes, side by side: "zed2" (twin revision 3: stereo depth with
+holes, flying pixels and noise growing with range², RGB exposure, white balance and noise) and
+"ideal" (a perfect render), both with the head camera's per-scene calibration error (or none,
+``--exact-calibration``).
+
 Metrics: ADD, ADD-S, symmetry-aware ADD (the minimum of ADD over the catalog's symmetry
 rotations), success at 0.1 x diameter, translation and rotation error (rotation: the
-smallest over the symmetry rotations), locate precision/recall, and latency per stage.
+smallest over the symmetry rotations), locate precision/recall, and latency per stage. Pose
+errors are against the truth and against the truth seen through the nominal camera (the camera
+pose the frame carries; the calibration error between the two is no perception's to remove).
 """
 
 from __future__ import annotations
@@ -47,14 +54,26 @@ class Capture:
     split: str
     seed: int
     target: str
+    # object name -> the pose as the nominal camera sees it: where the object would be if the
+    # camera were where the frame says (T_nominal inv(T_true) T). A perception that reads the
+    # frame's T_world_camera cannot do better than this; truth - truth_nominal is the head
+    # camera's calibration error at the object.
+    truth_nominal: dict | None = None
 
 
 class SimRig:
     """The sim service's own world (``services.sim.world.SimWorld``: the floor, the robot at its
-    initial pose, the scene, the same renderer), so the benchmark sees what the service sees."""
+    initial pose, the scene, the same renderer and head-camera sensor), so the benchmark sees
+    what the service sees.
 
-    def __init__(self, width: int = 640, height: int = 360):
-        self.world = SimWorld(camera_size=(width, height))
+    ``sensor`` "zed2" (twin revision 3: stereo depth with holes, flying pixels and noise ∝ z²,
+    RGB exposure, white balance and noise) or "ideal" (a perfect render); ``calibration``
+    "drawn" (the head camera's true pose off the nominal one by a per-scene error) or "exact".
+    The default, ideal and exact, is the twin of revisions 1-2."""
+
+    def __init__(self, width: int = 640, height: int = 360, sensor: str = "ideal", calibration: str = "exact"):
+        self.sensor, self.calibration = sensor, calibration
+        self.world = SimWorld(camera_size=(width, height), sensor=sensor, calibration=calibration)
         self.q = initial_configuration()
         self._seq = 0
 
@@ -77,11 +96,15 @@ class SimRig:
         self.world.step(settle)
         truth = {name: transform_from_pose(pose["position"], pose["quaternion_xyzw"])
                  for name, pose in self.world.object_poses().items()}
-        image = self.world.render_camera("left")
         self._seq += 1
+        image = self.world.render_camera("left", seq=self._seq)
+        nominal, true = self.world.camera_poses("left")
+        seen = nominal @ np.linalg.inv(true)
+        truth_nominal = {name: seen @ T for name, T in truth.items()}
         frame = CameraFrame(camera="left", seq=self._seq, stamp=self._seq / CAMERA_HZ, rgb=image.rgb,
                             depth=image.depth, K=image.K.copy(), T_world_camera=image.T_world_camera.copy())
-        return Capture(frame, self.world.joint_state()[0], truth, task, split, seed, scene.target.name)
+        return Capture(frame, self.world.joint_state()[0], truth, task, split, seed, scene.target.name,
+                       truth_nominal)
 
 
 # --- metrics ------------------------------------------------------------------------------------
@@ -121,19 +144,32 @@ def _stats(values) -> dict:
             "mean": statistics.fmean(values)}
 
 
+def _pose_query(perception):
+    """pose(frame, name, joints) of one catalog instance: by name (instance=True) where the
+    perception core resolves words to several instances, else its one-name call."""
+    import inspect
+
+    if "instance" in inspect.signature(perception.pose).parameters:
+        return lambda frame, name, joints: perception.pose(frame, name, joints, instance=True)
+    return perception.pose
+
+
 def run_queries(scenes: int, seed: int, perception=None, width: int = 640, height: int = 360,
-                progress=None) -> list[dict]:
-    """One record per query: every task x split x seed with the object present, and the same
-    scene with the object removed."""
+                progress=None, sensor: str = "zed2", calibration: str = "drawn",
+                task_names=None, splits=None) -> list[dict]:
+    """One record per query: every task x split x seed with the object present, the same
+    scene with the object removed, and another kind's object. Pose errors against the truth
+    and (``nominal_*``) against the truth seen through the nominal camera."""
     from services.perception.core import ObjectNotFound, Perception
     from services.perception.robot import RobotMask
 
     perception = perception or Perception(robot_mask=RobotMask())
     perception.warm_up()
+    pose = _pose_query(perception)
     records = []
-    with SimRig(width, height) as rig:
-        for task in tasks():
-            for split in SPLITS:
+    with SimRig(width, height, sensor=sensor, calibration=calibration) as rig:
+        for task in task_names or tasks():
+            for split in splits or SPLITS:
                 for s in range(seed, seed + scenes):
                     for query in ("present", "removed", "other"):
                         cap = rig.capture(task, split, s)
@@ -147,11 +183,11 @@ def run_queries(scenes: int, seed: int, perception=None, width: int = 640, heigh
                             if wanted == task_spec(task).object:
                                 wanted = names[(here + 1) % len(names)]
                         record = {"task": task, "split": split, "seed": s, "object": wanted,
-                                  "present": query == "present", "query": query}
+                                  "present": query == "present", "query": query, "sensor": sensor}
                         removed = query != "present"
                         t0 = time.perf_counter()
                         try:
-                            det = perception.pose(cap.frame, wanted, cap.joints)
+                            det = pose(cap.frame, wanted, cap.joints)
                         except ObjectNotFound as error:
                             record.update(found=False, latency_ms=(time.perf_counter() - t0) * 1e3,
                                           best_confidence=error.details.get("best_confidence"))
@@ -162,6 +198,13 @@ def run_queries(scenes: int, seed: int, perception=None, width: int = 640, heigh
                             if not removed:
                                 record.update(pose_errors(cap.target, det.T_world_object,
                                                           cap.truth[cap.target]))
+                                nominal = pose_errors(cap.target, det.T_world_object,
+                                                      cap.truth_nominal[cap.target])
+                                record.update({f"nominal_{k}": nominal[k]
+                                               for k in ("add", "add_s", "add_sym", "translation", "rotation_deg")})
+                        if query == "present":   # the calibration error at the object
+                            T, Tn = cap.truth[cap.target], cap.truth_nominal[cap.target]
+                            record["calibration_mm"] = float(np.linalg.norm(T[:3, 3] - Tn[:3, 3]) * 1e3)
                         records.append(record)
                         if progress:
                             progress(record)
@@ -192,12 +235,25 @@ def summarise(records: list[dict]) -> dict:
             "latency_ms": _stats([r["latency_ms"] for r in rows]),
         }
     stages = sorted({k for r in found for k in r["timing_ms"]})
+    per_split = {}
+    for split in sorted({r["split"] for r in present}):
+        rows = [r for r in present if r["split"] == split]
+        per_split[split] = {"scenes": len(rows), "found": sum(1 for r in rows if r["found"]),
+                            "add_s_ok": rate(rows, "add_s"), "nominal_add_s_ok": rate(rows, "nominal_add_s"),
+                            "translation_mm": _stats([r["translation"] * 1e3 for r in rows if r["found"]]),
+                            "nominal_translation_mm": _stats([r["nominal_translation"] * 1e3
+                                                              for r in rows if r["found"]])}
     return {
         "queries": len(records), "present": len(present), "absent": len(absent),
         "add_s_ok": rate(present, "add_s"), "add_sym_ok": rate(present, "add_sym"),
         "add_ok": rate(present, "add"),
+        "nominal_add_s_ok": rate(present, "nominal_add_s"),
         "translation_mm": _stats([r["translation"] * 1e3 for r in found]),
+        "nominal_translation_mm": _stats([r["nominal_translation"] * 1e3 for r in found]),
+        "calibration_mm": _stats([r.get("calibration_mm") for r in present]),
         "rotation_deg": _stats([r["rotation_deg"] for r in found]),
+        "nominal_rotation_deg": _stats([r["nominal_rotation_deg"] for r in found]),
+        "per_split": per_split,
         "locate": {"precision": len(correct) / max(detections, 1),
                    "recall": len(correct) / max(len(present), 1),
                    "false_positives": len(false_positives), "misses": len(present) - len(found)},
@@ -212,59 +268,122 @@ def _fmt(value, digits=1, scale=1.0):
     return "–" if value is None else f"{value * scale:.{digits}f}"
 
 
-def report(summary: dict, meta: dict) -> str:
-    s = summary
+# The goals on the twin's sensor (revision 3: zed2, drawn calibration), every task and split.
+GOALS = {"add_s_ok": 0.95, "translation_median_mm": 5.0, "precision": 0.99, "recall": 0.99,
+         "latency_median_ms": 150.0, "latency_p95_ms": 400.0}
+
+
+def _rows(s: dict) -> dict:
+    """The headline figures of one sensor's summary (name -> value)."""
+    return {
+        "ADD-S < 0.1d (%)": 100 * s["add_s_ok"],
+        "ADD-S < 0.1d vs nominal-camera truth (%)": 100 * s["nominal_add_s_ok"],
+        "symmetry-aware ADD < 0.1d (%)": 100 * s["add_sym_ok"],
+        "plain ADD < 0.1d (%)": 100 * s["add_ok"],
+        "translation error median (mm)": s["translation_mm"]["median"],
+        "translation error mean / p95 (mm)": (s["translation_mm"]["mean"], s["translation_mm"]["p95"]),
+        "translation error vs nominal-camera truth median (mm)": s["nominal_translation_mm"]["median"],
+        "translation error vs nominal-camera truth mean / p95 (mm)": (s["nominal_translation_mm"]["mean"],
+                                                                      s["nominal_translation_mm"]["p95"]),
+        "calibration error at the object median / p95 (mm)": (s["calibration_mm"]["median"], s["calibration_mm"]["p95"]),
+        "rotation error median / p95 (°)": (s["rotation_deg"]["median"], s["rotation_deg"]["p95"]),
+        "locate precision": s["locate"]["precision"],
+        "locate recall": s["locate"]["recall"],
+        "false positives / absent queries": (s["locate"]["false_positives"], s["absent"]),
+        "misses / present queries": (s["locate"]["misses"], s["present"]),
+        "locate + pose latency median (ms)": s["latency_ms"]["median"],
+        "locate + pose latency p95 (ms)": s["latency_ms"]["p95"],
+        "not-found latency median (ms)": s["latency_absent_ms"]["median"],
+    }
+
+
+_GOAL_TEXT = {"ADD-S < 0.1d (%)": "≥ 95 %", "translation error median (mm)": "≤ 5 mm",
+              "locate precision": "≥ 0.99", "locate recall": "≥ 0.99",
+              "locate + pose latency median (ms)": "≤ 150 ms", "locate + pose latency p95 (ms)": "≤ 400 ms"}
+
+
+def _cell(value) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, tuple):
+        return " / ".join(_cell(v) for v in value)
+    if isinstance(value, int):
+        return str(value)
+    return f"{value:.3f}" if abs(value) <= 1.0 else f"{value:.2f}"
+
+
+def _ratio(a, b) -> str:
+    if isinstance(a, tuple) or isinstance(b, tuple) or a is None or b is None:
+        return ""
+    return f"×{b / a:.2f}" if a else ""
+
+
+def report(summaries: dict, meta: dict) -> str:
+    """Markdown: the headline figures of each sensor side by side with their ratio (second /
+    first), then per split, per object and per stage for each sensor."""
+    sensors = list(summaries)
+    two = len(sensors) == 2
     lines = [
         f"# Perception benchmark: {meta['scenes']} scene(s) per task and split, seed {meta['seed']}, "
-        f"{meta['width']}x{meta['height']}",
+        f"{meta['width']}x{meta['height']}, sensors {', '.join(sensors)}, calibration {meta['calibration']}",
         "",
         f"Machine: {meta['machine']}, load average {meta['load']}. Robot at its initial pose in view; "
-        "each scene queried with the object present, removed, and for another task's object.",
+        "each scene queried with the object present, removed, and for another kind's object. "
+        "\"Nominal-camera truth\" is the object's pose seen through the camera pose the frame carries "
+        "(T_nominal inv(T_true) T_object): the best any perception reading the frame can do; the truth "
+        "differs from it by the head camera's calibration error.",
         "",
-        "| metric | value | goal |",
-        "|---|---|---|",
-        f"| ADD-S < 0.1d | {_fmt(s['add_s_ok'], 1, 100)} % | ≥ 99 % |",
-        f"| symmetry-aware ADD < 0.1d | {_fmt(s['add_sym_ok'], 1, 100)} % | ≥ 95 % |",
-        f"| plain ADD < 0.1d | {_fmt(s['add_ok'], 1, 100)} % | |",
-        f"| translation error mean / median / p95 | {_fmt(s['translation_mm']['mean'], 2)} / "
-        f"{_fmt(s['translation_mm']['median'], 2)} / {_fmt(s['translation_mm']['p95'], 2)} mm | mean ≤ 5 mm |",
-        f"| rotation error median / p95 | {_fmt(s['rotation_deg']['median'], 2)} / {_fmt(s['rotation_deg']['p95'], 2)} ° | |",
-        f"| locate precision / recall | {_fmt(s['locate']['precision'], 3)} / {_fmt(s['locate']['recall'], 3)} "
-        f"({s['locate']['false_positives']} false positives in {s['absent']} absent queries, "
-        f"{s['locate']['misses']} misses in {s['present']}) | |",
-        f"| locate + pose latency median / p95 | {_fmt(s['latency_ms']['median'])} / {_fmt(s['latency_ms']['p95'])} ms "
-        f"| median ≤ 150 ms |",
-        f"| not-found latency median | {_fmt(s['latency_absent_ms']['median'])} ms | |",
-        "",
-        "| object | scenes | found | ADD-S ok | sym. ADD ok | ADD ok | transl. mean (mm) | rot. median (°) | latency median (ms) |",
-        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, o in s["per_object"].items():
-        lines.append(f"| {name} | {o['scenes']} | {o['found']} | {_fmt(o['add_s_ok'], 0, 100)} % | "
-                     f"{_fmt(o['add_sym_ok'], 0, 100)} % | {_fmt(o['add_ok'], 0, 100)} % | "
-                     f"{_fmt(o['translation_mm']['mean'], 2)} | {_fmt(o['rotation_deg']['median'], 2)} | "
-                     f"{_fmt(o['latency_ms']['median'])} |")
-    lines += ["", "| stage | median (ms) | p95 (ms) |", "|---|---|---|"]
-    for name, st in s["stages_ms"].items():
-        lines.append(f"| {name} | {_fmt(st['median'])} | {_fmt(st['p95'])} |")
+    rows = {name: _rows(s) for name, s in summaries.items()}
+    lines += ["| metric | " + " | ".join(sensors) + (" | ratio" if two else "") + " | goal |",
+              "|---" * (len(sensors) + (3 if two else 2)) + "|"]
+    for metric in rows[sensors[0]]:
+        values = [rows[name][metric] for name in sensors]
+        ratio = f" | {_ratio(values[0], values[1])}" if two else ""
+        lines.append(f"| {metric} | " + " | ".join(_cell(v) for v in values) + f"{ratio} | {_GOAL_TEXT.get(metric, '')} |")
+    for name, s in summaries.items():
+        lines += ["", f"## {name}", "",
+                  "| split | scenes | found | ADD-S ok | ADD-S ok (nominal) | transl. median (mm) | transl. median, nominal (mm) |",
+                  "|---|---|---|---|---|---|---|"]
+        for split, o in s["per_split"].items():
+            lines.append(f"| {split} | {o['scenes']} | {o['found']} | {_fmt(o['add_s_ok'], 0, 100)} % | "
+                         f"{_fmt(o['nominal_add_s_ok'], 0, 100)} % | {_fmt(o['translation_mm']['median'], 2)} | "
+                         f"{_fmt(o['nominal_translation_mm']['median'], 2)} |")
+        lines += ["", "| object | scenes | found | ADD-S ok | sym. ADD ok | ADD ok | transl. median (mm) | "
+                      "rot. median (°) | latency median (ms) |", "|---|---|---|---|---|---|---|---|---|"]
+        for obj, o in s["per_object"].items():
+            lines.append(f"| {obj} | {o['scenes']} | {o['found']} | {_fmt(o['add_s_ok'], 0, 100)} % | "
+                         f"{_fmt(o['add_sym_ok'], 0, 100)} % | {_fmt(o['add_ok'], 0, 100)} % | "
+                         f"{_fmt(o['translation_mm']['median'], 2)} | {_fmt(o['rotation_deg']['median'], 2)} | "
+                         f"{_fmt(o['latency_ms']['median'])} |")
+        lines += ["", "| stage | median (ms) | p95 (ms) |", "|---|---|---|"]
+        for stage, st in s["stages_ms"].items():
+            lines.append(f"| {stage} | {_fmt(st['median'])} | {_fmt(st['p95'])} |")
     return "\n".join(lines) + "\n"
 
 
-def bench_perception(scenes: int = 3, seed: int = 0, width: int = 640, height: int = 360) -> dict:
-    """Run the benchmark: `scenes` seeds (seed, seed+1, ...) of every task and split, each
-    queried with its object present and removed. Returns the summary, the per-query records
+def bench_perception(scenes: int = 3, seed: int = 0, width: int = 640, height: int = 360,
+                     sensors=("ideal", "zed2"), calibration: str = "drawn", task_names=None,
+                     splits=None, progress=None) -> dict:
+    """Run the benchmark on each sensor (the same scenes and calibration error): `scenes`
+    seeds (seed, seed+1, ...) of every task and split, each queried with its object present,
+    removed and another kind's object. Returns the summary per sensor, the per-query records
     and a markdown report (`"report"`)."""
     import os
 
     t0 = time.perf_counter()
-    records = run_queries(scenes, seed, width=width, height=height)
-    summary = summarise(records)
-    meta = {"scenes": scenes, "seed": seed, "width": width, "height": height,
+    records, summaries = [], {}
+    for sensor in sensors:
+        rows = run_queries(scenes, seed, width=width, height=height, sensor=sensor, calibration=calibration,
+                           task_names=task_names, splits=splits, progress=progress)
+        records += rows
+        summaries[sensor] = summarise(rows)
+    meta = {"scenes": scenes, "seed": seed, "width": width, "height": height, "calibration": calibration,
             "machine": f"{platform.machine()}, {os.cpu_count()} cores",
             "load": ", ".join(f"{x:.2f}" for x in os.getloadavg()),
             "wall_s": time.perf_counter() - t0}
-    text = report(summary, meta) + f"\nWall time {meta['wall_s']:.0f} s.\n"
-    return {"summary": summary, "meta": meta, "records": records, "report": text}
+    text = report(summaries, meta) + f"\nWall time {meta['wall_s']:.0f} s.\n"
+    return {"summary": summaries, "meta": meta, "records": records, "report": text}
 
 
 def calibrate(records: list[dict], path=None) -> dict:
@@ -276,7 +395,7 @@ def calibrate(records: list[dict], path=None) -> dict:
     from services.perception.core import CONFIDENCE_PATH
 
     rows = [r for r in records if r.get("found")]
-    names = ["score", "colour_distance", "height_error", "rmse_mm", "log_points"]
+    names = ["score", "colour_distance", "height_error", "misfit_mm", "log_points"]
     X = np.array([[r["features"][n] for n in names] for r in rows])
     y = np.array([1.0 if r["present"] and r["translation"] < 0.5 * r["diameter"] else 0.0 for r in rows])
     mean, std = X.mean(axis=0), X.std(axis=0) + 1e-9
@@ -301,11 +420,20 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m ofa.bench.perception", description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--sensors", default="ideal,zed2",
+                        help="comma-separated head-camera sensors, side by side (default ideal,zed2)")
+    parser.add_argument("--exact-calibration", action="store_true",
+                        help="no head-camera calibration error (default: drawn per scene)")
+    parser.add_argument("--tasks", default=None, help="comma-separated tasks (default all)")
+    parser.add_argument("--splits", default=None, help="comma-separated splits (default all)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--calibrate", action="store_true",
-                        help="refit services/perception/confidence.json from these scenes")
+                        help="refit services/perception/confidence.json from these scenes (every sensor's)")
     args = parser.parse_args(argv)
-    result = bench_perception(args.scenes, args.seed)
+    result = bench_perception(args.scenes, args.seed, sensors=tuple(args.sensors.split(",")),
+                              calibration="exact" if args.exact_calibration else "drawn",
+                              task_names=args.tasks.split(",") if args.tasks else None,
+                              splits=args.splits.split(",") if args.splits else None)
     if args.calibrate:
         print(json.dumps(calibrate(result["records"]), indent=2))
     print(json.dumps(result, indent=2, default=float) if args.json else result["report"])

@@ -23,6 +23,7 @@ segment points that lie on the fitted model.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import threading
@@ -433,7 +434,14 @@ class Perception:
         pixels = self._group(model, scene, seed_centre, model.radius + params.group_margin)
         if len(pixels) < params.segmentation.min_points:
             return None, None
-        estimate = estimate_resting(model, view, plane.frame, scene.points[pixels], pixels, params.pose)
+        # the cleaned depth the scene's points come from, and the depth noise at this range
+        if scene.depth is not None:
+            view = View(scene.depth, view.K, view.T_world_camera)
+        sigma = float(scene.sigma(np.median(view.depth.reshape(-1)[pixels])))
+        pose_params = dataclasses.replace(params.pose, noise=sigma)
+        estimate = estimate_resting(model, view, plane.frame, scene.points[pixels], pixels, pose_params)
+        if estimate.score < params.pose.min_score:   # nothing like the model here: no regrouping
+            return None, pixels
         # regroup around the fitted origin (fragments cut apart by an occluder join here) and
         # refine once more on the regrouped points; a seed far from the object's centre (a
         # fragment of a large object) moves the group, and then the search runs again on it
@@ -450,18 +458,18 @@ class Perception:
                 break
             pixels = regrouped
             first_group = np.union1d(first_group, pixels)
-            estimate = estimate_resting(model, view, plane.frame, scene.points[pixels], pixels, params.pose)
+            estimate = estimate_resting(model, view, plane.frame, scene.points[pixels], pixels, pose_params)
         q = plane.to_plane(scene.points[pixels])
         camera = plane.to_plane(view.T_world_camera[None, :3, 3])[0]
         state = np.array([[T_plane[0, 3], T_plane[1, 3], math.atan2(T_plane[1, 0], T_plane[0, 0])]])
         rng = np.random.default_rng(params.pose.seed)
         sample = q if len(q) <= params.pose.fine_points else q[rng.choice(len(q), params.pose.fine_points, replace=False)]
-        state, rmse, _ = planar_icp(model, sample, state, params.pose.fine_thresholds[-3:], camera,
-                                    params.pose.damping)
-        from .pose import states_to_world
+        from .pose import scaled, states_to_world
 
+        state, rmse, _ = planar_icp(model, sample, state, scaled(params.pose.fine_thresholds[-3:], pose_params),
+                                    camera, params.pose.damping, visible=sigma > 0)
         T = states_to_world(plane.frame, state)[0]
-        scores = render_compare(model, T[None], view, pixels, params.pose)
+        scores = render_compare(model, T[None], view, pixels, pose_params)
         T[:3, :3] = model.canonical_rotation(T[:3, :3])
         estimate = PoseEstimate(T, float(scores.score[0]), float(scores.fit[0]), float(scores.coverage[0]),
                                 int(scores.visible[0]), float(scores.depth_error[0]), float(rmse[0]),
@@ -474,12 +482,15 @@ class Perception:
         rgb = np.asarray(frame.rgb).reshape(-1, 3)[mask].astype(np.float64) / 255.0
         chroma = chromaticity(np.median(rgb, axis=0))
         heights = plane.height(scene.points[mask])
-        top = float(np.percentile(heights, 98))
+        # the top face's height: its 98th percentile less what the depth noise adds to it
+        top = float(np.percentile(heights, 98)) - sigma
         features = {
             "score": estimate.score, "fit": estimate.fit, "coverage": estimate.coverage,
             "colour_distance": float(np.linalg.norm(chroma - model.chroma)),
             "height_error": abs(math.log(max(top, 1e-3) / model.height)),
-            "rmse_mm": estimate.inlier_rmse * 1e3,
+            # the ICP residual beyond what the depth noise explains (a noisy depth's right fit
+            # has a residual of about sigma; a wrong model's exceeds it)
+            "misfit_mm": math.sqrt(max(estimate.inlier_rmse ** 2 - sigma ** 2, 0.0)) * 1e3,
             "log_points": math.log(len(mask)),
         }
         confidence = confidence_of(features, self.confidence_model)

@@ -71,6 +71,20 @@ class ObjectModel:
         return out.reshape(points.shape[:-1])
 
     @cached_property
+    def area(self) -> float:
+        """m², the mesh's surface area (the scoring points' density is SCORING_POINTS / area)."""
+        v = np.asarray(self.obj.mesh.vertices, dtype=np.float64)
+        f = np.asarray(self.obj.mesh.faces)
+        return float(0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1).sum())
+
+    def coverage_cell(self, depth: float, focal: float) -> int:
+        """Pixels per side of the cells render-and-compare measures coverage on, at this range:
+        big enough that a surface facing the camera puts about 2 scoring points in each (2 px
+        for a cup at the head camera's range, 3 for the tray)."""
+        per_pixel = len(self.points) / self.area * (depth / focal) ** 2
+        return int(np.clip(math.ceil(math.sqrt(2.0 / max(per_pixel, 1e-9))), 2, 4))
+
+    @cached_property
     def grid_flat(self) -> np.ndarray:
         return self.grid.reshape(-1, self.grid.shape[-1]).astype(np.int64)
 

@@ -12,9 +12,10 @@ In the spirit of FoundationPose's model-based mode, on a CPU budget:
    distances; correspondences come from the model's nearest-point grid.
 3. **Render-and-compare.** Each refined hypothesis projects the model's camera-facing surface
    points into the depth image. A point whose depth agrees (within `match_tol`) is a match, a
-   point where the camera sees *through* it (observed depth farther, or no return) is a
-   violation, a point behind an observed surface is occluded (neutral: the hand or the
-   object itself hides it). `fit` = matches / (non-occluded points), `coverage` = the
+   point where the camera sees *through* it (observed depth farther) is a violation, a point
+   behind an observed surface is occluded (neutral: the hand or the object itself hides it),
+   a point on a pixel without depth (a stereo hole) neutral too. With a noisy depth
+   (`PoseParams.noise`) the tolerances grow to `noise_k` sigma. `fit` = matches / (non-occluded points), `coverage` = the
    segment's pixels that the model covers; score = fit x coverage. The wrong side of a mug
    handle puts handle points over free table (violations) and leaves the real handle's
    pixels uncovered, so it loses.
@@ -49,6 +50,18 @@ class PoseParams:
     violation_tol: float = 0.015    # m, observed farther than the model by more: violation
     damping: float = 1e-6
     seed: int = 0
+    # depth noise at the object (m, one sigma; 0: exact depth): every distance tolerance above
+    # is at least noise_k times this, so that a noisy stereo depth keeps its inliers
+    noise: float = 0.0
+    noise_k: float = 2.5
+    # a best coarse score below this: nothing like the model is there; the fine stage is skipped
+    min_score: float = 0.15
+
+
+def scaled(thresholds, params: PoseParams) -> tuple:
+    """ICP inlier distances no tighter than the depth noise allows (noise_k sigma)."""
+    floor = params.noise_k * params.noise
+    return tuple(max(t, floor) for t in thresholds)
 
 
 @dataclass(frozen=True)
@@ -99,10 +112,17 @@ def _rot2(yaw: np.ndarray) -> np.ndarray:
 
 
 def planar_icp(model: ObjectModel, q: np.ndarray, states: np.ndarray, thresholds,
-               camera: np.ndarray, damping: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               camera: np.ndarray, damping: float = 1e-6,
+               visible: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine (H, 3) states [x, y, yaw] (plane frame) so that scene points q (n, 3, plane
     frame) lie on the model. A pair counts only when its model normal faces the camera
     (`camera`: its centre in the plane frame): the camera cannot have seen a back face.
+
+    `visible`: correspondences only among the model points that face the camera at each
+    state (a KD-tree per state and iteration) instead of the nearest of all. With depth noise
+    larger than half a wall (a cup's), a point of the outer wall that the noise put inside it
+    is nearest to the inner wall, whose normal faces away: dropped, the remaining points all
+    lie outside the wall and pull the model towards the camera, iteration after iteration.
     Returns states, inlier RMSE (H,) and inlier fraction (H,)."""
     states = np.array(states, dtype=np.float64)
     ray = q - camera
@@ -111,13 +131,18 @@ def planar_icp(model: ObjectModel, q: np.ndarray, states: np.ndarray, thresholds
     frac = np.zeros(H)
     n_points = len(q)
     qz = np.broadcast_to(q[None, :, 2], (H, n_points))
+    # the camera-facing model points at each starting state (the fine stage moves by mm)
+    fronts = _front_trees(model, states, camera) if visible else None
     for threshold in thresholds:
         c = np.cos(states[:, 2])[:, None]
         s = np.sin(states[:, 2])[:, None]
         rx = q[None, :, 0] - states[:, 0:1]                       # (H, n): q - t
         ry = q[None, :, 1] - states[:, 1:2]
         m = np.stack([c * rx + s * ry, -s * rx + c * ry, qz], axis=-1)   # R^T (q - t)
-        idx = model.nearest(m)
+        if visible:
+            idx = _visible_nearest(fronts, m, threshold)
+        else:
+            idx = model.nearest(m)
         ok = idx >= 0
         safe = np.where(ok, idx, 0)
         p = model.icp_points[safe]
@@ -130,6 +155,8 @@ def planar_icp(model: ObjectModel, q: np.ndarray, states: np.ndarray, thresholds
         facing = nx * ray[None, :, 0] + ny * ray[None, :, 1] + n[..., 2] * ray[None, :, 2] < 0
         w = (ok & facing & (dist2 < threshold * threshold)).astype(np.float64)
         J = np.stack([nx, ny, -ry * nx + rx * ny], axis=-1)       # (H, n, 3)
+        if model.yaw_period == 0.0:   # a body of revolution: its yaw is unobservable, hold it
+            J[..., 2] = 0.0
         Jw = J * w[..., None]
         JtJ = Jw.transpose(0, 2, 1) @ J + damping * np.eye(3)
         Jtr = (Jw * r[..., None]).sum(axis=1)
@@ -138,6 +165,34 @@ def planar_icp(model: ObjectModel, q: np.ndarray, states: np.ndarray, thresholds
         rmse = np.sqrt((w * r * r).sum(axis=1) / np.maximum(count, 1))
         frac = count / n_points
     return states, rmse, frac
+
+
+def _front_trees(model: ObjectModel, states: np.ndarray, camera: np.ndarray) -> list:
+    """Per state: (indices of the ICP points whose normal faces the camera, their KD-tree)."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    pts, nrm = model.icp_points, model.icp_normals
+    for x, y, yaw in states:
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        cam_model = R.T @ (camera - np.array([x, y, 0.0]))       # the camera in the model frame
+        front = np.flatnonzero(((pts - cam_model) * nrm).sum(axis=1) < 0)
+        out.append((front, cKDTree(pts[front]) if len(front) else None))
+    return out
+
+
+def _visible_nearest(fronts: list, m: np.ndarray, limit: float) -> np.ndarray:
+    """(H, n) index of the nearest camera-facing ICP point to each model-frame point m (H, n, 3)
+    of each state; -1 beyond 2 x limit."""
+    out = np.full(m.shape[:2], -1, dtype=np.int64)
+    for h, (front, tree) in enumerate(fronts):
+        if tree is None:
+            continue
+        dist, local = tree.query(m[h], distance_upper_bound=2 * limit)
+        hit = np.isfinite(dist)
+        out[h, hit] = front[local[hit]]
+    return out
 
 
 def states_to_world(plane_frame: np.ndarray, states: np.ndarray) -> np.ndarray:
@@ -211,23 +266,29 @@ def render_compare(model: ObjectModel, poses: np.ndarray, view: View, segment_pi
     flat = np.where(inside, v * w + u, 0)
     observed = view.depth.reshape(-1)[flat].astype(np.float64)
     gap = observed - z                                                  # > 0: we see behind it
-    violation = inside & ((observed <= 0) | (gap > params.violation_tol))
-    occluded = inside & (observed > 0) & (gap < -params.match_tol)
-    considered = inside & ~occluded
-    closeness = np.clip(1.0 - (gap / params.match_tol) ** 2, 0.0, 1.0) * (considered & ~violation)
+    match_tol = max(params.match_tol, params.noise_k * params.noise)
+    violation_tol = max(params.violation_tol, (params.noise_k + 1.0) * params.noise)
+    # no return (0): a stereo hole (occlusion, no texture, a removed depth edge) says nothing
+    hole = observed <= 0
+    violation = inside & ~hole & (gap > violation_tol)
+    occluded = inside & ~hole & (gap < -match_tol)
+    considered = inside & ~occluded & ~hole
+    closeness = np.clip(1.0 - (gap / match_tol) ** 2, 0.0, 1.0) * (considered & ~violation)
     visible = considered.sum(axis=1)
     fit = closeness.sum(axis=1) / np.maximum(visible, 1)
     matched = closeness > 0
     depth_error = np.abs(gap * matched).sum(axis=1) / np.maximum(matched.sum(axis=1), 1)
-    # coverage on a 2x2-pixel grid (the model points are ~1 per pixel at the head camera)
-    cw, ch = (w + 1) // 2, (h + 1) // 2
-    cells = np.where(inside, (v // 2) * cw + (u // 2), -1)
+    # coverage on a grid of k x k-pixel cells, k such that the model's scoring points put ~2 in
+    # each (2 px for most objects at the head camera; a large tray's points are sparser)
+    k = model.coverage_cell(float(np.median(T[:, 2, 3])), float(view.K[0, 0]))
+    cw, ch = (w + k - 1) // k, (h + k - 1) // k
+    cells = np.where(inside, (v // k) * cw + (u // k), -1)
     H = len(poses)
     hit = np.zeros((H, ch * cw + 1), dtype=bool)
     hit[np.repeat(np.arange(H), cells.shape[1]), cells.reshape(-1)] = True  # -1 -> last column
     hit[:, -1] = False
     sv, su = np.divmod(np.asarray(segment_pixels), w)
-    seg_cells = np.unique((sv // 2) * cw + (su // 2))
+    seg_cells = np.unique((sv // k) * cw + (su // k))
     coverage = hit[:, seg_cells].mean(axis=1) if len(seg_cells) else np.zeros(H)
     return Scores(fit * coverage, fit, coverage, visible, violation.sum(axis=1), depth_error)
 
@@ -299,7 +360,7 @@ def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, po
     # wide first correspondences let its far walls pull it into place
     coarse = tuple(max(t, f * model.radius) for t, f in
                    zip(params.coarse_thresholds, (0.45, 0.35, 0.25, 0.15, 0.0, 0.0, 0.0)))
-    coarse = coarse + params.coarse_thresholds[len(coarse):]
+    coarse = scaled(coarse + params.coarse_thresholds[len(coarse):], params)
     states, _, _ = planar_icp(model, _subsample(q, params.coarse_points, rng), states,
                               coarse, camera_plane, params.damping)
     timing["hypotheses"] = (time.perf_counter() - t0) * 1e3
@@ -309,11 +370,16 @@ def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, po
                             params.coarse_score_points)
     order = np.argsort(-scores.score)[: params.keep]
     timing["score"] = (time.perf_counter() - t1) * 1e3
+    if scores.score[order[0]] < params.min_score:
+        best = int(order[0])
+        T = states_to_world(plane_frame, states[best:best + 1])[0]
+        return PoseEstimate(T, float(scores.score[best]), float(scores.fit[best]), float(scores.coverage[best]),
+                            int(scores.visible[best]), float(scores.depth_error[best]), math.inf, hypotheses, timing)
 
     t2 = time.perf_counter()
     fine_q = _subsample(q, params.fine_points, rng)
-    states, rmse, _ = planar_icp(model, fine_q, states[order], params.fine_thresholds, camera_plane,
-                                 params.damping)
+    states, rmse, _ = planar_icp(model, fine_q, states[order], scaled(params.fine_thresholds, params),
+                                 camera_plane, params.damping, visible=params.noise > 0)
     poses = states_to_world(plane_frame, states)
     scores = render_compare(model, poses, view, pixels, params)
     best = int(np.argmax(scores.score))
@@ -333,7 +399,7 @@ def track(model: ObjectModel, view: View, T_last: np.ndarray, points_world: np.n
     t0 = time.perf_counter()
     rng = np.random.default_rng(params.seed)
     T, rmse, _ = icp_6dof(model, _subsample(points_world, params.fine_points, rng), T_last,
-                          params.track_thresholds, view.T_world_camera[:3, 3], params.damping)
+                          scaled(params.track_thresholds, params), view.T_world_camera[:3, 3], params.damping)
     scores = render_compare(model, T[None], view, pixels, params)
     T = T.copy()
     T[:3, :3] = model.canonical_rotation(T[:3, :3])

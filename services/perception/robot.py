@@ -5,7 +5,8 @@ be taken for objects. With the joint positions (the canonical 24-vector of the r
 forward kinematics places every visual primitive of the URDF (boxes, cylinders, spheres) in
 world, and a point is "robot" when it lies inside one of them grown by `margin`. The test is a
 lookup in a voxel grid of the grown primitives (built once per configuration; a
-lookup of 10^5 points takes ~2 ms).
+lookup of 10^5 points takes ~2 ms; a configuration within 1e-4 rad of the last one reuses its
+grid).
 """
 
 from __future__ import annotations
@@ -24,6 +25,12 @@ _KINDS = {"box": 0, "cylinder": 1, "sphere": 2}
 
 class RobotMask:
     """Point-in-robot tests at a joint configuration. Thread-safe (one lock around FK)."""
+
+    # rad: configurations this close share the cached grid (1e-4 rad moves a point 1 m from the
+    # joint by 0.1 mm, far inside the margin). A robot at rest reports joints that differ by
+    # ~1e-6 rad from frame to frame (the position controllers settle), and the grid takes
+    # ~25-70 ms to build.
+    same_configuration = 1e-4
 
     def __init__(self, margin: float = 0.005, voxel: float = 0.01, urdf_path=URDF_PATH):
         self.margin = margin
@@ -82,7 +89,7 @@ class RobotMask:
         the last configuration's grid is cached."""
         q = np.asarray(q, dtype=np.float64)
         with self._lock:
-            if self._cache is not None and np.array_equal(self._cache[0], q):
+            if self._cache is not None and np.abs(self._cache[0] - q).max() <= self.same_configuration:
                 return self._cache[1], self._cache[2]
         poses = self.poses(q)
         # a voxel is the robot's when its centre lies in a primitive grown by the margin plus

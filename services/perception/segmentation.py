@@ -1,15 +1,24 @@
 """Tabletop segmentation from one depth image: the support plane, then the things on it.
 
+0. Depth cleaning (`clean_depth`) for a stereo camera's depth: the noise is measured on the
+   frame itself (second differences along image rows, robustly, as sigma = a z²: stereo
+   depth error grows with the square of range); when it is above `noise_floor` at 1 m the
+   depth is smoothed by an edge-preserving bilateral filter (range sigma `smooth_range`), and
+   pixels beside a depth step (flying pixels mixing fore- and background) and isolated
+   returns are dropped. A noise-free depth (a perfect render) passes unchanged.
 1. Back-project the depth image into world points (the camera pose is known).
 2. Support plane: RANSAC over a subsample with a gravity prior (normal within
    `max_tilt_deg` of world +z) and a height prior: the best-supported plane within
    `height_window` of the work cell's table top (shared/workcell.py) — the floor around the
    table often fills more of the image than the table itself — else the highest of the planes
-   nearly as well supported as the best; refined by least squares on its inliers.
-3. Candidates: points between `min_height` and `max_height` above the plane whose foot lies
-   inside the plane's observed extent (its inliers' convex hull), minus the points that lie on
-   the robot's own geometry (`RobotMask`, from forward kinematics) when joint positions are
-   known.
+   nearly as well supported as the best; refined by least squares on its inliers. Inlier
+   distances are max(fixed, `noise_k` x sigma(z)) for each point; the plane's residuals then
+   re-measure the noise scale `a` that every later tolerance reads.
+3. Candidates: points between max(`min_height`, `noise_k` sigma(z)) and `max_height` above the
+   plane whose foot lies inside the plane's observed extent (its inliers' convex hull), minus
+   the points that lie on the robot's own geometry (`RobotMask`, from forward kinematics) when
+   joint positions are known, minus isolated candidate pixels (fewer than `min_neighbours` of
+   their 8 neighbours are candidates: table noise above the threshold).
 4. Clusters: the candidates in a voxel grid (`voxel` m), 26-connected components; objects
    closer than a voxel merge (the scenes keep 2 cm between footprints).
 
@@ -19,9 +28,11 @@ Everything is numpy/scipy on the caller's thread; no state is kept between frame
 from __future__ import annotations
 
 import functools
+import math
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull
@@ -43,6 +54,13 @@ class SegmentationParams:
     voxel: float = 0.01             # m, clustering grid
     min_points: int = 25            # smaller clusters are noise
     seed: int = 0
+    # depth noise (stereo: sigma = a z², a in m per m²) and cleaning
+    noise_floor: float = 0.0015     # a below this: the depth is taken as exact, not filtered
+    smooth_px: int = 7              # bilateral filter window (px)
+    smooth_range: float = 0.03      # m, its range sigma: steps larger than this are kept sharp
+    edge_step: float = 0.02         # m (at least; and 6 sigma(z)): a larger 3x3 depth range is a discontinuity
+    noise_k: float = 2.5            # tolerances in units of sigma(z)
+    min_neighbours: int = 4         # of 8: a candidate pixel with fewer candidate neighbours is noise
 
 
 class SegmentationError(RuntimeError):
@@ -56,6 +74,7 @@ class Plane:
     hull: np.ndarray                # (k, 2) the observed extent, in plane coordinates
     frame: np.ndarray               # (4, 4) plane frame in world: z = normal, origin on it
     inliers: int
+    noise: float = 0.0              # a: depth noise sigma = a z² (m, z in m), from the residuals
 
     def height(self, points: np.ndarray) -> np.ndarray:
         return points @ self.normal + self.offset
@@ -109,6 +128,50 @@ class Scene:
     robot: np.ndarray               # (h*w,) bool: on the robot's geometry
     segments: list[Segment] = field(default_factory=list)
     timing_ms: dict = field(default_factory=dict)
+    depth: np.ndarray | None = None  # (h, w) the cleaned depth the points come from
+    noise: float = 0.0              # a: depth noise sigma = a z² (the plane's estimate)
+
+    def sigma(self, z) -> np.ndarray:
+        """The depth noise (m, one sigma) at range z (m)."""
+        return self.noise * np.square(z)
+
+
+def measure_noise(depth: np.ndarray, step: int = 4) -> float:
+    """a in sigma = a z²: the depth noise of a frame, from second differences along rows at
+    `step` px (a local plane has none) over pixels with valid depth, robustly (median)."""
+    d = depth[::2].astype(np.float64)            # every other row is plenty
+    left, mid, right = d[:, :-2 * step], d[:, step:-step], d[:, 2 * step:]
+    ok = (left > 0) & (mid > 0) & (right > 0)
+    if ok.sum() < 100:
+        return 0.0
+    second = (left - 2 * mid + right)[ok] / np.square(mid[ok])
+    small = np.abs(second) < 0.2                 # steps between surfaces are not noise
+    if small.sum() < 100:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(second[small])) / math.sqrt(6.0))
+
+
+def clean_depth(depth: np.ndarray, params: "SegmentationParams") -> tuple[np.ndarray, float]:
+    """(cleaned depth, a): a noisy (stereo) depth smoothed edge-preservingly, with the pixels on
+    depth steps (flying pixels) and isolated returns removed; a noise-free one unchanged."""
+    a = measure_noise(depth)
+    if a < params.noise_floor:
+        return depth, a
+    d = np.ascontiguousarray(depth, dtype=np.float32)
+    valid = d > 0
+    out = cv2.bilateralFilter(d, params.smooth_px, params.smooth_range, params.smooth_px)
+    out[~valid] = 0.0
+    # 3x3 depth range over valid pixels: a step (or a flying pixel between two surfaces)
+    big = np.float32(1e3)
+    lo = cv2.erode(np.where(valid, out, big), np.ones((3, 3), np.uint8))
+    hi = cv2.dilate(out, np.ones((3, 3), np.uint8))
+    step = np.maximum(np.float32(params.edge_step), np.float32(6.0 * a) * out * out)
+    edge = valid & (hi - lo > step)
+    keep = valid & ~edge
+    neighbours = cv2.boxFilter(keep.astype(np.uint8), cv2.CV_16U, (3, 3), normalize=False)
+    keep &= neighbours >= 6                     # itself + 5 of its 8 neighbours
+    out[~keep] = 0.0
+    return out, max(measure_noise(out), params.noise_floor)   # the noise left after smoothing
 
 
 def world_points(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray) -> np.ndarray:
@@ -145,12 +208,18 @@ def _plane_frame(normal: np.ndarray, offset: float, anchor: np.ndarray) -> np.nd
     return T
 
 
-def fit_plane(points: np.ndarray, params: SegmentationParams = SegmentationParams()) -> Plane:
-    """The support plane among (n, 3) world points (RANSAC with a gravity prior + refinement)."""
+def fit_plane(points: np.ndarray, params: SegmentationParams = SegmentationParams(),
+              ranges: np.ndarray | None = None, noise: float = 0.0) -> Plane:
+    """The support plane among (n, 3) world points (RANSAC with a gravity prior + refinement).
+    `ranges` (n,): each point's depth, with `noise` the a of sigma = a z² (0: exact depth):
+    the inlier distances grow with the noise where it exceeds the fixed ones."""
     if len(points) < 50:
         raise SegmentationError(f"only {len(points)} depth points: cannot find a support plane")
+    if ranges is None:
+        ranges = np.ones(len(points))
     rng = np.random.default_rng(params.seed)
-    sample = points if len(points) <= 4000 else points[rng.choice(len(points), 4000, replace=False)]
+    pick = np.arange(len(points)) if len(points) <= 4000 else rng.choice(len(points), 4000, replace=False)
+    sample, sample_sigma = points[pick], noise * np.square(ranges[pick])
     # Hypotheses from points at the expected support height when there are enough of them:
     # with the floor in view, triples drawn from all points rarely land on the table at all.
     pool = sample
@@ -169,7 +238,8 @@ def fit_plane(points: np.ndarray, params: SegmentationParams = SegmentationParam
     normals, triples = normals[ok], triples[ok]
     offsets = -np.einsum("ij,ij->i", normals, triples[:, 0])
     distance = np.abs(sample @ normals.T + offsets)          # (n, k)
-    counts = (distance < params.plane_threshold).sum(axis=0)
+    threshold = np.maximum(params.plane_threshold, params.noise_k * sample_sigma)
+    counts = (distance < threshold[:, None]).sum(axis=0)
     heights = -offsets / normals[:, 2]
     near = (np.zeros(len(counts), dtype=bool) if params.expected_height is None
             else np.abs(heights - params.expected_height) < params.height_window)
@@ -179,18 +249,29 @@ def fit_plane(points: np.ndarray, params: SegmentationParams = SegmentationParam
         good = counts >= 0.8 * counts.max()
         best = int(np.flatnonzero(good)[np.argmax(heights[good])])
     normal, offset = normals[best], offsets[best]
-    for threshold in (params.plane_threshold, params.refine_threshold):
-        inliers = points[np.abs(points @ normal + offset) < threshold]
+    sigma = noise * np.square(ranges)
+    schedule = [(params.plane_threshold, params.noise_k), (params.refine_threshold, 2.0)]
+    if noise > 0:   # more rounds: the noise is re-measured on the plane each time
+        schedule = [(params.plane_threshold, params.noise_k)] * 2 + [(params.refine_threshold, 2.0)] * 2
+    for fixed, k in schedule:
+        residual = points @ normal + offset
+        mask = np.abs(residual) < np.maximum(fixed, k * sigma)
+        inliers = points[mask]
         if len(inliers) < 3:
             raise SegmentationError("the support plane has too few points")
-        centre = inliers.mean(axis=0)
-        _, _, vt = np.linalg.svd(inliers - centre, full_matrices=False)
+        weights = 1.0 / np.maximum(sigma[mask], 1e-3) ** 2 if noise > 0 else np.ones(len(inliers))
+        centre = (inliers * weights[:, None]).sum(axis=0) / weights.sum()
+        _, _, vt = np.linalg.svd((inliers - centre) * np.sqrt(weights)[:, None], full_matrices=False)
         normal = vt[2] * (1.0 if vt[2, 2] > 0 else -1.0)
         offset = -normal @ centre
+        if noise > 0:   # re-measure a on the plane: sigma of residual / z² (MAD, truncation-corrected)
+            r = (inliers @ normal + offset) / np.square(ranges[mask])
+            noise = max(float(1.4826 * np.median(np.abs(r))), 1e-6)
+            sigma = noise * np.square(ranges)
     frame = _plane_frame(normal, offset, centre)
     xy = (inliers - frame[:3, 3]) @ frame[:3, :2]
     hull = xy[ConvexHull(xy).vertices] if len(xy) >= 3 else xy
-    return Plane(normal, float(offset), hull, frame, len(inliers))
+    return Plane(normal, float(offset), hull, frame, len(inliers), float(noise))
 
 
 def inside_convex_polygon(vertices: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -214,18 +295,27 @@ def segment(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray,
     timing = {}
     t0 = time.perf_counter()
     h, w = depth.shape
+    depth, noise = clean_depth(depth, params)
+    timing["clean"] = (time.perf_counter() - t0) * 1e3
     points = world_points(depth, K, T_world_camera)
-    valid = depth.reshape(-1) > 0
+    flat_depth = depth.reshape(-1).astype(np.float64)
+    valid = flat_depth > 0
     grid = np.zeros((h, w), dtype=bool)
     grid[::params.stride, ::params.stride] = True
     sub = grid.reshape(-1) & valid
-    plane = fit_plane(points[sub], params)
+    plane = fit_plane(points[sub], params, flat_depth[sub], noise if noise >= params.noise_floor else 0.0)
+    noise = plane.noise if noise >= params.noise_floor else 0.0
     timing["plane"] = (time.perf_counter() - t0) * 1e3
 
     t1 = time.perf_counter()
     height = np.full(h * w, -1.0)
     height[valid] = plane.height(points[valid])
-    above = valid & (height > params.min_height) & (height < params.max_height)
+    low = np.maximum(params.min_height, params.noise_k * noise * np.square(flat_depth))
+    above = valid & (height > low) & (height < params.max_height)
+    if noise > 0:   # isolated points above the threshold are the table's noise tail
+        grid_above = above.reshape(h, w).astype(np.uint8)
+        count = cv2.boxFilter(grid_above, cv2.CV_16U, (3, 3), normalize=False).reshape(-1)
+        above &= count >= params.min_neighbours + 1
     index = np.flatnonzero(above)
     local = plane.to_plane(points[index])
     inside = inside_convex_polygon(plane.hull, local[:, :2])
@@ -256,7 +346,9 @@ def segment(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray,
             if len(members) < params.min_points:
                 continue
             pix = index[members]
+            if noise > 0 and local[members, 2].max() < (params.noise_k + 1.5) * noise * np.median(flat_depth[pix]) ** 2:
+                continue    # no higher than the table's noise: a bump of it, not a thing on it
             segments.append(Segment(label, pix, points[pix], local[members, :2],
                                     local[members, 2]))
     timing["clusters"] = (time.perf_counter() - t2) * 1e3
-    return Scene(plane, w, h, points, valid, candidate, robot, segments, timing)
+    return Scene(plane, w, h, points, valid, candidate, robot, segments, timing, depth, noise)
