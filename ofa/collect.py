@@ -2,11 +2,13 @@
 
     ofa collect grasp_cup --episodes 30 --out data/grasp_cup [--seed 0] [--split in]
 
-brings up the sim (lockstep, head-left camera), the robot service and the planner (which
-chooses T_m, exactly as at run time) on a private router,
-then for every attempt: resets the scene (seeded), lets the scripted expert (``ofa.expert``)
-stream servo targets to the robot service exactly as a policy would, and records what the
-runtime publishes — camera frames, robot states, and the servo commands — with a
+brings up the sim (lockstep, head-left camera), the robot service, perception and the planner on
+a private router, then for every attempt: resets the scene (seeded); estimates the object's pose
+with perception and lets the planner choose T_m from that estimate, exactly as at run time
+(errors included: the sensor's noise, the camera's calibration error); lets the scripted expert
+(``ofa.expert``) arrive at that T_m and, like a teleoperator who sees the real object, grasp the
+object where it truly is (``ofa.correction``), streaming servo targets to the robot service
+exactly as a policy would; and records what the runtime publishes — camera frames, robot states, and the servo commands — with a
 :class:`Recorder` that only listens on the bus. Successful episodes are saved; failed attempts
 are reported and discarded (``--keep-failures`` keeps them, flagged ``success: false``). The
 dataset is written episode by episode, so an interrupted collection keeps every finished
@@ -23,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from deploy.graph import DEMONSTRATOR_IDENTITY, ServiceSpec
+from ofa.correction import corrected
 from ofa.expert import FPS, Expert, servo_seeds
 from ofa.runtime import lockstep_runtime
 from shared.bus import Bus
@@ -40,6 +43,7 @@ COLLECT_GRAPH = (   # run as a lockstep runtime (ofa.runtime): the sim in lockst
     ServiceSpec("router", "router"),
     ServiceSpec("sim", "service", "services.sim.node", depends_on=("router",)),
     ServiceSpec("robot", "service", "services.robot.node", depends_on=("sim",)),
+    ServiceSpec("perception", "service", "services.perception.node", depends_on=("sim",)),
     ServiceSpec("planner", "service", "services.planner.node", depends_on=("robot",)),
 )
 WAIT_S = 30.0
@@ -108,6 +112,20 @@ def _wait_for_planner_frame(bus: Bus, frames_before: int, timeout_s: float = WAI
         time.sleep(0.02)
 
 
+def _estimate_at_reset(bus: Bus, name: str, timeout_s: float = WAIT_S) -> dict:
+    """Perception's pose of ``name`` in the camera frame of the reset (stamp 0): a frame of the
+    scene before may still be the newest it holds for a moment."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        seen = bus.query(bus.keys.perception_pose, {"object": name, "instance": True}, timeout=WAIT_S)
+        if seen["stamp"] == 0.0:
+            return seen
+        if time.monotonic() > deadline:
+            raise ObserverTimeout(f"perception has not seen the camera frame of the reset in {timeout_s:.0f} s "
+                                  f"(its newest is of {seen['stamp']} s)")
+        time.sleep(0.02)
+
+
 def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, split: str, kin: RobotKinematics,
                    seq_base: int, keep_failures: bool) -> dict:
     """One attempt: reset, plan, stream, record; saves the episode when it succeeded."""
@@ -127,13 +145,18 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
                       "the robot state after the reset")
     _wait_for_planner_frame(bus, planner_frames)
     expert = Expert(task, np.random.default_rng([seed, 0xE4]), obj=name)
-    # T_m as the planner chooses it at run time (from the true pose here, from perception there)
-    reply = bus.query(bus.keys.planner_pre_manipulation, {"object": name, "task": task, **truth}, timeout=WAIT_S)
+    # T_m as the pipeline chooses it at run time: the planner's, from perception's estimate
+    seen = _estimate_at_reset(bus, name)
+    estimate = {"position": seen["position"], "quaternion_xyzw": seen["quaternion_xyzw"]}
+    T_estimate = transform_from_pose(estimate["position"], estimate["quaternion_xyzw"])
+    reply = bus.query(bus.keys.planner_pre_manipulation, {"object": name, "task": task, **estimate}, timeout=WAIT_S)
     reachable = [c for c in reply["candidates"] if c.get("reachable")]
     if not reachable:
         raise ValueError(f"the planner finds no reachable pre-manipulation pose: {reply['candidates'][0].get('reason')}")
-    steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin, PreManipulation.from_json(reachable[0]),
-                            planner_paths(bus, name, truth))
+    # the demonstrator grasps the object where it is: from T_m on, it corrects the estimate's error
+    pm_planned = corrected(PreManipulation.from_json(reachable[0]), T_estimate, T_object, expert.object.symmetry)
+    steps, pm = expert.plan(T_object, np.array(recorder.latest_state.position), kin, pm_planned,
+                            planner_paths(bus, name, estimate))
     start_palms = {s: transform_from_pose(recorder.latest_state.palm_poses[i, :3], recorder.latest_state.palm_poses[i, 3:])
                    for i, s in enumerate(d.SIDES)}
     pre_manipulation = _rows({s: pm.poses.get(s, start_palms[s]) for s in d.SIDES})
@@ -166,7 +189,9 @@ def record_episode(bus: Bus, recorder: Recorder, writer, task: str, seed: int, s
     meta = {"seed": seed, "split": split, "twin_revision": scene["twin_revision"],
             "success": bool(status.success), "object": name,
             "sides": list(pm.sides), "pre_manipulation": pm.name, "lift_height": round(status.height, 4),
-            "held_for_s": round(status.held_for, 3)}
+            "held_for_s": round(status.held_for, 3),
+            # how far perception's estimate (and so T_m) was off: what the demonstrator corrected
+            "estimate_error_mm": round(1000 * float(np.linalg.norm(T_estimate[:3, 3] - T_object[:3, 3])), 2)}
     if status.success or keep_failures:
         writer.save_episode(spec.instruction, meta)
     else:

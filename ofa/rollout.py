@@ -12,10 +12,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ofa.correction import corrected
 from ofa.expert import FPS, Expert, ExpertStep, servo_seeds
 from services.robot.controller import RobotController
 from services.sim.world import SimWorld
 from shared.config import CONTROL_HZ
+from shared.errors import OfaError
 from shared.geometry import transform_from_pose
 from shared.messages import CameraFrame, ServoTarget
 from shared.objects.catalog import load_catalog
@@ -83,11 +85,24 @@ def planner_paths(planner, object_name: str, T_object: np.ndarray):
     return path
 
 
+def perceived_pose(perception, world: SimWorld, name: str) -> np.ndarray:
+    """Perception's estimate (4x4, world) of the instance ``name`` in the head camera's view now."""
+    image = world.render_camera("left")
+    frame = CameraFrame("left", 0, world.time, image.rgb, image.depth, image.K, image.T_world_camera)
+    try:
+        return perception.pose(frame, name, joints=world.joint_state()[0], instance=True).T_world_object
+    except OfaError as exc:
+        raise ValueError(f"perception: {exc.message}") from exc
+
+
 def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in", placement=None,
-                       on_step=None, planner=None, programs=None) -> dict:
+                       on_step=None, planner=None, programs=None, perception=None) -> dict:
     """Reset, plan and execute one demonstration; returns success and what happened. With a
     ``planner`` (services.planner.core.Planner), T_m is the planner's choice, as in ``ofa
-    collect`` and at run time. ``programs`` overrides the demonstrator's (ofa/data/expert.json)."""
+    collect`` and at run time; with ``perception`` too (services.perception.core.Perception),
+    the planner chooses it from perception's estimate, and the demonstrator corrects towards the
+    true object from T_m on (``ofa.correction``), as ``ofa collect`` does. ``programs``
+    overrides the demonstrator's (ofa/data/expert.json)."""
     scene = make_scene(task, split, seed, placement)
     world.reset(scene)
     robot = LocalRobot(world)
@@ -95,8 +110,11 @@ def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in",
     expert = Expert(task, rng, programs, obj=scene.target.name)
     gt = world.object_poses()[expert.object.name]
     T_object = transform_from_pose(gt["position"], gt["quaternion_xyzw"])
-    pm = planner_pre_manipulation(planner, world, task, T_object, expert.object.name) if planner is not None else None
-    paths = planner_paths(planner, expert.object.name, T_object) if planner is not None else None
+    T_seen = T_object if perception is None else perceived_pose(perception, world, expert.object.name)
+    pm = planner_pre_manipulation(planner, world, task, T_seen, expert.object.name) if planner is not None else None
+    if pm is not None and perception is not None:
+        pm = corrected(pm, T_seen, T_object, expert.object.symmetry)
+    paths = planner_paths(planner, expert.object.name, T_seen) if planner is not None else None
     steps, pm = expert.plan(T_object, world.joint_state()[0], robot.kinematics, pm, paths)
     detector = SuccessDetector.for_task(task, gt["position"], gt["quaternion_xyzw"], expert.object.name)
     status = None
@@ -107,22 +125,27 @@ def run_expert_episode(world: SimWorld, task: str, seed: int, split: str = "in",
         obj = world.object_poses()[expert.object.name]
         status = detector.update(world.time, obj["position"], obj["quaternion_xyzw"])
     return {"task": task, "seed": seed, "object": expert.object.name, "success": status.success, "status": status.to_json(),
+            "estimate_error_mm": round(1000 * float(np.linalg.norm(T_seen[:3, 3] - T_object[:3, 3])), 2),
             "steps": len(steps), "pre_manipulation": pm.name, "turn_deg": round(float(np.degrees(pm.turn)), 3), "ik_error": robot.controller.last_error,
             "sides": list(pm.sides), "hands": task_spec(task).hands}
 
 
 def expert_trials(task: str, episodes: int, seed: int = 0, split: str = "in", programs=None, on_episode=None) -> list[dict]:
-    """The demonstrator's success on ``episodes`` seeded placements, in this process, with the
-    planner's T_m (``ofa expert``): the quick check while tuning ``ofa/data/expert.json`` and
-    ``shared/objects/pre_manipulation.json``. An episode the planner or the demonstrator cannot
-    start counts as a failure with its reason, never as skipped."""
+    """The demonstrator's success on ``episodes`` seeded placements, in this process, as ``ofa
+    collect`` records them: T_m the planner's, from perception's estimate; the demonstrator
+    correcting towards the true object (``ofa expert``): the quick check while tuning
+    ``ofa/data/expert.json`` and ``shared/objects/pre_manipulation.json``. An episode the
+    perception, the planner or the demonstrator cannot start counts as a failure with its
+    reason, never as skipped."""
+    from services.perception.core import Perception
     from services.planner.core import Planner
 
-    world, planner, out = SimWorld(), Planner(), []
+    world, planner, perception, out = SimWorld(), Planner(), Perception(), []
     try:
         for s in range(seed, seed + episodes):
             try:
-                result = run_expert_episode(world, task, s, split, planner=planner, programs=programs)
+                result = run_expert_episode(world, task, s, split, planner=planner, programs=programs,
+                                            perception=perception)
             except ValueError as exc:  # no reachable T_m, no IK for the demonstrator's path
                 result = {"task": task, "seed": s, "success": False, "error": str(exc)}
             out.append(result)
