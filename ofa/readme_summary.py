@@ -22,7 +22,7 @@ BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 SUMMARY_EXPERIMENT = "table1"
 SUMMARY_METHODS = ("ofa", "act")
 SUMMARY_DEMOS = 30
-OTHER_PAGES = ("position", "background", "demos")
+OTHER_PAGES = ("position", "background", "demos", "instance", "ablation")
 README_NAME = "README.md"
 
 

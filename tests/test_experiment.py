@@ -294,7 +294,7 @@ def test_a_single_cell_at_0_or_100_percent_writes_its_results_in_a_fresh_folder(
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     cup = next(line for line in md.read_text().splitlines() if line.startswith("| Grasp Cup"))
     assert f"{25 * successes} % [" in cup
-    assert "grasp_cup-ofa-30-in" in ex.read_ledger(out / ex.LEDGER_NAME)["cells"]
+    assert ex.ledger_key("grasp_cup-ofa-30-in", ex.TWIN_REVISION) in ex.read_ledger(out / ex.LEDGER_NAME)["cells"]
 
 
 def test_cells_measured_on_another_machine_stay_in_the_results_and_a_new_measurement_replaces_its_own(tmp_path):
@@ -318,7 +318,7 @@ def test_cells_measured_on_another_machine_stay_in_the_results_and_a_new_measure
     assert "3 of 35 cells measured" in md.read_text()
     assert "| grasp_cup-ofa-30 | 30 |" in md.read_text()         # a's checkpoint provenance, kept
     ledger = ex.read_ledger(out / ex.LEDGER_NAME)
-    assert ledger["cells"]["take_mug-ofa-30-in"]["successes"] == 1
+    assert ledger["cells"][ex.ledger_key("take_mug-ofa-30-in", ex.TWIN_REVISION)]["successes"] == 1
     assert set(ledger["checkpoints"]) == {"grasp_cup-ofa-30", "take_mug-ofa-30"}
 
 
@@ -336,9 +336,9 @@ def test_the_results_say_which_revision_of_the_twin_each_cell_ran_on(tmp_path):
 
 def test_a_cell_the_ledger_holds_is_not_built_again_unless_remeasured(tmp_path):
     cells = ex.select(ex.experiment("table1"), ["grasp_cup"], ["act", "ofa"])
-    ledger = {"cells": {"grasp_cup-ofa-30-in": {"successes": 17, "episodes": 20, "ci95": [0.64, 0.95],
-                                               "seed": 1000, "failures_by_stage": {"VERIFY": 3}}},
-              "checkpoints": {}}
+    ledger = {"cells": {ex.ledger_key("grasp_cup-ofa-30-in", ex.TWIN_REVISION): {
+        "successes": 17, "episodes": 20, "ci95": [0.64, 0.95], "seed": 1000, "failures_by_stage": {"VERIFY": 3},
+        "twin_revision": ex.TWIN_REVISION}}, "checkpoints": {}}
     fake, lines = StandIns(), []
     summary = ex.run_experiment(cells, fake.stages(), tmp_path, episodes=20, progress=recording(lines), ledger=ledger)
     assert summary.recorded == [ex.Cell("grasp_cup", "ofa", 30, "in")]
@@ -384,3 +384,29 @@ def test_an_ablated_cell_evaluates_the_plain_cells_checkpoint_with_its_images_re
     assert stand_ins.calls["train"] == 1 and stand_ins.ablations == ["none", "grey"]
     md, _ = ex.write_results(ex.experiment("ablation"), tmp_path, tmp_path / "results")
     assert "OFA (grey images)" in md.read_text() and "The paper has no such experiment" in md.read_text()
+
+
+def test_a_cell_measured_again_on_a_newer_twin_stands_beside_its_older_measurement(tmp_path):
+    """The ledger keeps each revision's measurement of a cell; the page shows the newest with the
+    one before it, and a cell measured on an older twin only says so."""
+    assert ex.TWIN_REVISION >= 3
+    root, out = tmp_path / "experiments", tmp_path / "docs" / "results"
+    older = ex.TWIN_REVISION - 1
+    out.mkdir(parents=True)
+    (out / ex.LEDGER_NAME).write_text(json.dumps({"cells": {
+        ex.ledger_key("grasp_cup-ofa-30-in", older): {"successes": 19, "episodes": 20, "ci95": [0.76, 0.99],
+                                                      "seed": 1000, "failures_by_stage": {}, "twin_revision": older},
+        ex.ledger_key("take_mug-ofa-30-in", older): {"successes": 10, "episodes": 20, "ci95": [0.3, 0.7],
+                                                     "seed": 1000, "failures_by_stage": {}, "twin_revision": older}},
+        "checkpoints": {}}))
+    artifacts = ex.Artifacts(root)
+    assert artifacts.base == root / f"rev{ex.TWIN_REVISION}"          # a new twin's artifacts of its own
+    write_fake_report(artifacts.report(ex.Cell("grasp_cup", "ofa", 30, "in")), 17, 20)
+    md, _ = ex.write_results(ex.experiment("table1"), root, out)
+    ledger = ex.read_ledger(out / ex.LEDGER_NAME)
+    assert ledger["cells"][ex.ledger_key("grasp_cup-ofa-30-in", older)]["successes"] == 19   # kept
+    assert ledger["cells"][f"grasp_cup-ofa-30-in@rev{ex.TWIN_REVISION}"]["successes"] == 17
+    rows = {row[0]: row[1:] for row in ex.results_rows(ex.experiment("table1"), ex.ledger_results(
+        ex.experiment("table1"), ledger), ex.load_paper_results())}
+    assert rows["Grasp Cup"][8] == f"85 % [64–95] n=20; rev {older}: 95 %"
+    assert rows["Take Mug"][8] == f"50 % [30–70] n=20 (rev {older})"
