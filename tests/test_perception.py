@@ -252,3 +252,53 @@ def test_the_support_extent_test_matches_scipy_and_world_points_follow_the_camer
         T[:3, 3] = [0.1, 0.2, 1.0]
         centre = world_points(depth, K, T).reshape(48, 64, 3)[24, 32]
         np.testing.assert_allclose(centre, T[:3, :3] @ [0, 0, 2.0] + T[:3, 3], atol=1e-9)
+
+
+# --- the revision-3 twin: a ZED2-like stereo camera and a head-camera calibration error --------
+
+# One scene per task, the first seed of the "in" split whose target is the task's default instance.
+ZED2_SCENES = [("grasp_cup", 6), ("take_mug", 0), ("hold_scanner", 2), ("catch_loopy", 0),
+               ("pinch_toy", 2), ("grasp_sanitizer", 2), ("lift_tray", 0)]
+
+
+@pytest.fixture(scope="module")
+def zed2_rig():
+    with SimRig(sensor="zed2", calibration="drawn") as r:
+        yield r
+
+
+@pytest.mark.parametrize("task,seed", ZED2_SCENES)
+def test_pose_on_the_stereo_camera_is_within_its_goal(zed2_rig, perception, task, seed):
+    """On a frame of the ZED2-like sensor (noise growing with range², holes, flying pixels, the
+    exposure and white balance of the scene) the pose is within a centimetre of the truth and
+    ADD-S < 0.1 d; against the truth seen through the nominal camera (what the frame's camera
+    pose allows at best; the truth is off it by the head camera's calibration error, ~5 mm at
+    the object) within 8 mm (the median over the bench's scenes is 1-2 mm; a small object such as
+    the duck, ~100 points, keeps the correlated stereo noise over its few pixels: 5.5 mm here)."""
+    from shared.objects.scenes import task_spec
+
+    capture = zed2_rig.capture(task, "in", seed)
+    assert capture.target == task_spec(task).object          # the default instance
+    detection = perception.pose(capture.frame, capture.target, capture.joints, instance=True)
+    truth = pose_errors(capture.target, detection.T_world_object, capture.truth[capture.target])
+    seen = pose_errors(capture.target, detection.T_world_object, capture.truth_nominal[capture.target])
+    assert truth["add_s"] < 0.1 * truth["diameter"]
+    assert truth["translation"] <= 0.01
+    assert seen["translation"] <= 0.008
+    assert detection.confidence > 0.5
+
+
+def test_stereo_depth_is_cleaned_and_its_noise_measured(zed2_rig, rig):
+    """The segmentation measures the stereo depth's noise (a in sigma = a z², ~1 cm at 1 m raw)
+    and smooths it; a perfect render is measured as exact and left alone."""
+    from services.perception.segmentation import SegmentationParams, clean_depth, measure_noise
+
+    noisy = zed2_rig.capture("grasp_cup", "in", 6).frame.depth
+    exact = rig.capture("grasp_cup", "in", 6).frame.depth
+    assert 0.004 < measure_noise(noisy) < 0.03
+    assert measure_noise(exact) < SegmentationParams().noise_floor
+    cleaned, a = clean_depth(noisy, SegmentationParams())
+    assert a < 0.7 * measure_noise(noisy)
+    assert (cleaned > 0).sum() <= (noisy > 0).sum()          # nothing invented where there was no depth
+    same, _ = clean_depth(exact, SegmentationParams())
+    assert same is exact

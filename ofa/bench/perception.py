@@ -364,7 +364,7 @@ def report(summaries: dict, meta: dict) -> str:
 
 def bench_perception(scenes: int = 3, seed: int = 0, width: int = 640, height: int = 360,
                      sensors=("ideal", "zed2"), calibration: str = "drawn", task_names=None,
-                     splits=None, progress=None) -> dict:
+                     splits=None, progress=None, perception_params=None) -> dict:
     """Run the benchmark on each sensor (the same scenes and calibration error): `scenes`
     seeds (seed, seed+1, ...) of every task and split, each queried with its object present,
     removed and another kind's object. Returns the summary per sensor, the per-query records
@@ -373,9 +373,15 @@ def bench_perception(scenes: int = 3, seed: int = 0, width: int = 640, height: i
 
     t0 = time.perf_counter()
     records, summaries = [], {}
+    perception = None
+    if perception_params is not None:
+        from services.perception.core import Perception
+        from services.perception.robot import RobotMask
+
+        perception = Perception(perception_params, robot_mask=RobotMask())
     for sensor in sensors:
-        rows = run_queries(scenes, seed, width=width, height=height, sensor=sensor, calibration=calibration,
-                           task_names=task_names, splits=splits, progress=progress)
+        rows = run_queries(scenes, seed, perception, width=width, height=height, sensor=sensor,
+                           calibration=calibration, task_names=task_names, splits=splits, progress=progress)
         records += rows
         summaries[sensor] = summarise(rows)
     meta = {"scenes": scenes, "seed": seed, "width": width, "height": height, "calibration": calibration,
@@ -389,7 +395,10 @@ def bench_perception(scenes: int = 3, seed: int = 0, width: int = 640, height: i
 def calibrate(records: list[dict], path=None) -> dict:
     """Refit the confidence model (logistic regression on the identification features) from
     benchmark records: positives are detections on the object, negatives detections of a
-    removed object or off the object. Writes services/perception/confidence.json."""
+    removed object or off the object. Writes services/perception/confidence.json. The records
+    should come from a run that reports every best candidate (``min_confidence`` 0, as
+    ``--calibrate`` runs): otherwise the absent queries that the old model already rejected
+    give no negatives."""
     from scipy.optimize import minimize
 
     from services.perception.core import CONFIDENCE_PATH
@@ -430,12 +439,22 @@ def main(argv=None) -> int:
     parser.add_argument("--calibrate", action="store_true",
                         help="refit services/perception/confidence.json from these scenes (every sensor's)")
     args = parser.parse_args(argv)
+    params = None
+    if args.calibrate:   # every query's best candidate, however unlikely: the negatives
+        import dataclasses
+
+        from services.perception.core import PerceptionParams
+
+        params = dataclasses.replace(PerceptionParams(), min_confidence=0.0)
     result = bench_perception(args.scenes, args.seed, sensors=tuple(args.sensors.split(",")),
                               calibration="exact" if args.exact_calibration else "drawn",
                               task_names=args.tasks.split(",") if args.tasks else None,
-                              splits=args.splits.split(",") if args.splits else None)
+                              splits=args.splits.split(",") if args.splits else None,
+                              perception_params=params)
     if args.calibrate:
         print(json.dumps(calibrate(result["records"]), indent=2))
+        print("(figures of a run that accepts every candidate: rerun without --calibrate)")
+        return 0
     print(json.dumps(result, indent=2, default=float) if args.json else result["report"])
     return 0
 

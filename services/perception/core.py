@@ -36,7 +36,7 @@ import numpy as np
 from shared.errors import OfaError, RequestError
 from shared.objects.catalog import UnknownObjectError, load_catalog
 
-from .models import ObjectModel, chromaticity, object_model
+from .models import ObjectModel, colour_distance, object_model
 from .pose import PoseEstimate, PoseParams, View, estimate_resting, planar_icp, render_compare, track
 from .segmentation import Scene, SegmentationParams, segment
 
@@ -64,6 +64,10 @@ class PerceptionParams:
     accept_confidence: float = 0.98 # a candidate this sure ends the search
     group_margin: float = 0.015     # m beyond the footprint radius that a segment may reach
     mask_distance: float = 0.01     # m: segment points this close to the fitted model are its mask
+    # a segment whose colour is farther than this from the model's under any white balance is
+    # not the object (the objects' own segments measure < 0.01 on both sensors; a different
+    # colour, 0.05-0.5)
+    max_colour_distance: float = 0.1
     same_object_distance: float = 0.04  # m: detections of two instances this close are one object
 
 
@@ -389,8 +393,10 @@ class Perception:
                 continue
             if seg.bottom > 0.5 * H + 0.02:      # floats above the table: not resting on it
                 continue
-            chroma = chromaticity(np.median(colours[seg.pixels].astype(np.float64), axis=0))
-            prior = (weights["colour_distance"] * float(np.linalg.norm(chroma - model.chroma))
+            colour = colour_distance(np.median(colours[seg.pixels].astype(np.float64), axis=0), model.chroma)
+            if colour > self.params.max_colour_distance:
+                continue
+            prior = (weights["colour_distance"] * colour
                      + weights["height_error"] * abs(math.log(max(seg.top, 1e-3) / H))
                      + weights["log_points"] * math.log(seg.size))
             out.append((-prior, seg))
@@ -480,13 +486,13 @@ class Perception:
         if len(mask) < params.segmentation.min_points // 2:
             return None, np.union1d(first_group, pixels)
         rgb = np.asarray(frame.rgb).reshape(-1, 3)[mask].astype(np.float64) / 255.0
-        chroma = chromaticity(np.median(rgb, axis=0))
+        colour = colour_distance(np.median(rgb, axis=0), model.chroma)   # under any white balance
         heights = plane.height(scene.points[mask])
         # the top face's height: its 98th percentile less what the depth noise adds to it
         top = float(np.percentile(heights, 98)) - sigma
         features = {
             "score": estimate.score, "fit": estimate.fit, "coverage": estimate.coverage,
-            "colour_distance": float(np.linalg.norm(chroma - model.chroma)),
+            "colour_distance": colour,
             "height_error": abs(math.log(max(top, 1e-3) / model.height)),
             # the ICP residual beyond what the depth noise explains (a noisy depth's right fit
             # has a residual of about sigma; a wrong model's exceeds it)

@@ -36,6 +36,24 @@ def chromaticity(rgb) -> np.ndarray:
     return (rgb / total)[..., :2]
 
 
+# A camera's auto white balance misses by up to ~20 % in red or blue against green (mixed or
+# coloured light); a colour is compared with the model's under every such gain.
+WHITE_BALANCE_GAINS = np.linspace(0.8, 1.25, 10)
+
+
+def colour_distance(rgb, chroma: np.ndarray) -> float:
+    """Chromaticity distance of an observed colour (r, g, b) to a model's chromaticity, the
+    least over the white-balance gains a camera may have applied (red and blue against green,
+    WHITE_BALANCE_GAINS each): a scene's white balance shifts every colour in it alike, so
+    this is what identification can rely on."""
+    rgb = np.asarray(rgb, dtype=np.float64)
+    r = rgb[0] / WHITE_BALANCE_GAINS[:, None]
+    b = rgb[2] / WHITE_BALANCE_GAINS[None, :]
+    total = r + rgb[1] + b + 1e-6
+    dr, dg = r / total - chroma[0], rgb[1] / total - chroma[1]
+    return float(np.sqrt((dr * dr + dg * dg).min()))
+
+
 @dataclass(frozen=True, eq=False)
 class ObjectModel:
     name: str
