@@ -362,7 +362,7 @@ def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, po
                    zip(params.coarse_thresholds, (0.45, 0.35, 0.25, 0.15, 0.0, 0.0, 0.0)))
     coarse = scaled(coarse + params.coarse_thresholds[len(coarse):], params)
     states, _, _ = planar_icp(model, _subsample(q, params.coarse_points, rng), states,
-                              coarse, camera_plane, params.damping)
+                              coarse, camera_plane, params.damping, visible=params.noise > 0)
     timing["hypotheses"] = (time.perf_counter() - t0) * 1e3
 
     t1 = time.perf_counter()
