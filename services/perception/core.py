@@ -61,13 +61,13 @@ class PerceptionParams:
     pose: PoseParams = PoseParams()
     max_candidates: int = 3         # segments that get a full pose fit
     min_confidence: float = 0.5     # below: "not found"
-    accept_confidence: float = 0.98 # a candidate this sure ends the search
+    accept_confidence: float = 0.9  # a candidate this sure ends the search
     group_margin: float = 0.015     # m beyond the footprint radius that a segment may reach
     mask_distance: float = 0.01     # m: segment points this close to the fitted model are its mask
     # a segment whose colour is farther than this from the model's under any white balance is
     # not the object (the objects' own segments measure < 0.01 on both sensors; a different
     # colour, 0.05-0.5)
-    max_colour_distance: float = 0.1
+    max_colour_distance: float = 0.05
     same_object_distance: float = 0.04  # m: detections of two instances this close are one object
 
 

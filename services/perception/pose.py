@@ -56,6 +56,7 @@ class PoseParams:
     noise_k: float = 2.5
     # a best coarse score below this: nothing like the model is there; the fine stage is skipped
     min_score: float = 0.15
+    visible_coarse_max: int = 4     # hypotheses up to which the coarse ICP pairs camera-facing points
 
 
 def scaled(thresholds, params: PoseParams) -> tuple:
@@ -361,8 +362,11 @@ def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, po
     coarse = tuple(max(t, f * model.radius) for t, f in
                    zip(params.coarse_thresholds, (0.45, 0.35, 0.25, 0.15, 0.0, 0.0, 0.0)))
     coarse = scaled(coarse + params.coarse_thresholds[len(coarse):], params)
+    # camera-facing pairs in the coarse stage only where few hypotheses must all converge (a
+    # body of revolution has one); many yaws are their own safeguard, and a KD-tree each costs
     states, _, _ = planar_icp(model, _subsample(q, params.coarse_points, rng), states,
-                              coarse, camera_plane, params.damping, visible=params.noise > 0)
+                              coarse, camera_plane, params.damping,
+                              visible=params.noise > 0 and len(states) <= params.visible_coarse_max)
     timing["hypotheses"] = (time.perf_counter() - t0) * 1e3
 
     t1 = time.perf_counter()
