@@ -256,10 +256,11 @@ def render_compare(model: ObjectModel, poses: np.ndarray, view: View, segment_pi
     T = view.T_camera_world[None] @ poses                              # (H, 4, 4) object in camera
     model_points = model.points[:points]
     model_normals = model.normals[:points]
-    P = np.einsum("hij,nj->hni", T[:, :3, :3], model_points) + T[:, None, :3, 3]
-    N = np.einsum("hij,nj->hni", T[:, :3, :3], model_normals)
+    Rt = T[:, :3, :3].transpose(0, 2, 1)
+    P = model_points @ Rt + T[:, None, :3, 3]                          # (H, n, 3), matmul: BLAS
+    N = model_normals @ Rt
     z = P[..., 2]
-    front = (np.einsum("hni,hni->hn", N, P) < 0) & (z > 1e-3)
+    front = ((N * P).sum(axis=-1) < 0) & (z > 1e-3)
     zs = np.where(front, z, 1.0)
     u = np.rint(P[..., 0] / zs * view.K[0, 0] + view.K[0, 2]).astype(np.int64)
     v = np.rint(P[..., 1] / zs * view.K[1, 1] + view.K[1, 2]).astype(np.int64)
@@ -316,8 +317,8 @@ def initial_states(model: ObjectModel, q: np.ndarray, camera_plane: np.ndarray, 
     view_dir /= np.linalg.norm(view_dir)
     R = _rot2(yaws)                                                     # (H, 2, 2)
     sample = slice(0, 1000)
-    pts = np.einsum("hij,nj->hni", R, model.points[sample, :2])
-    nrm = np.einsum("hij,nj->hni", R, model.normals[sample, :2])
+    pts = model.points[sample, :2] @ R.transpose(0, 2, 1)
+    nrm = model.normals[sample, :2] @ R.transpose(0, 2, 1)
     facing = (nrm @ view_dir[:2] + model.normals[None, sample, 2] * view_dir[2]) < 0  # (H, N)
     counts = np.maximum(facing.sum(axis=1), 1)
     visible_centre = (pts * facing[..., None]).sum(axis=1) / counts[:, None]
