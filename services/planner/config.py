@@ -27,9 +27,22 @@ class PlannerConfig:
     # --- camera obstacles
     voxel_size: float = 0.01            # m, the occupancy grid of the camera point cloud
     min_points_per_voxel: int = 2       # fewer is speckle
+    min_points_near_voxel: int = 6      # … and in its 3x3x3 block of voxels (stray noise points)
+    depth_noise_at_1m: float = 0.015    # m, the depth's noise (robust sigma) at 1 m; it grows with z²
+                                        #   (ZED2: < 1 % of range; 1.5 % on untextured surfaces)
+    depth_filter_radius: int = 2        # px of the subsampled image: the neighbourhood a pixel must agree with (0: no filter)
+    depth_consistency_sigmas: float = 3.0   # neighbours agree within this many sigmas of inverse depth
+    depth_min_support: int = 4          # agreeing neighbours a pixel needs (fewer: a flying pixel, speckle)
+    depth_noise_correlated: float = 0.16    # share of its variance that averaging neighbours does not remove
+                                        #   (correlated over the window: 0.16 leaves 43 % of sigma at 24 neighbours)
     robot_filter_margin: float = 0.03   # camera points this close to the robot's spheres are the robot
-    table_filter_height: float = 0.012  # points this close above the table top are the table
-    object_filter_margin: float = 0.01  # voxels this close to the target's model are the target
+    table_fit: bool = True              # fit the table plane seen and put it on the nominal top
+    table_fit_window: float = 0.03      # m: points this close to the nominal top are fitted; the largest correction
+    table_fit_max_tilt: float = 0.035   # rad (2°): a steeper plane is not the table (no correction)
+    table_filter_height: float = 0.012  # points this close above the table top are the table …
+    table_filter_sigmas: float = 4.0    # … or this many sigmas of their vertical depth noise, if more (heavy tails: 4)
+    object_filter_margin: float = 0.0125  # voxels this close to the target's model (across the ray) are the target …
+    object_filter_sigmas: float = 3.0   # … or this many depth-noise sigmas plus that along the ray
     fill_down: bool = True              # a voxel over the table stands on it: fill down to the top
     max_frame_age_s: float = 5.0        # an older camera frame is stale
     require_camera: bool = True         # refuse to plan before the first camera frame
