@@ -302,3 +302,19 @@ def test_stereo_depth_is_cleaned_and_its_noise_measured(zed2_rig, rig):
     assert (cleaned > 0).sum() <= (noisy > 0).sum()          # nothing invented where there was no depth
     same, _ = clean_depth(exact, SegmentationParams())
     assert same is exact
+
+
+def test_the_bench_reports_both_sensors_side_by_side():
+    """`ofa bench perception` on one task and split: the ideal and zed2 sensors in one table
+    with their ratio, errors against the truth and the nominal-camera truth, the calibration
+    error between them."""
+    from ofa.bench.perception import bench_perception
+
+    result = bench_perception(scenes=1, seed=0, task_names=["grasp_sanitizer"], splits=["in"])
+    ideal, zed2 = result["summary"]["ideal"], result["summary"]["zed2"]
+    assert ideal["present"] == zed2["present"] == 1 and ideal["absent"] == zed2["absent"] == 2
+    assert ideal["locate"]["recall"] == zed2["locate"]["recall"] == 1.0
+    assert ideal["nominal_translation_mm"]["median"] < 0.5       # a perfect render: only the method's error
+    assert zed2["calibration_mm"]["median"] == ideal["calibration_mm"]["median"] > 0   # the same scene, the same error
+    assert "| metric | ideal | zed2 | ratio | goal |" in result["report"]
+    assert {r["sensor"] for r in result["records"]} == {"ideal", "zed2"}

@@ -185,14 +185,16 @@ def run_queries(scenes: int, seed: int, perception=None, width: int = 640, heigh
                         record = {"task": task, "split": split, "seed": s, "object": wanted,
                                   "present": query == "present", "query": query, "sensor": sensor}
                         removed = query != "present"
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         try:
                             det = pose(cap.frame, wanted, cap.joints)
                         except ObjectNotFound as error:
                             record.update(found=False, latency_ms=(time.perf_counter() - t0) * 1e3,
+                                          cpu_ms=(time.process_time() - c0) * 1e3,
                                           best_confidence=error.details.get("best_confidence"))
                         else:
                             record.update(found=True, latency_ms=(time.perf_counter() - t0) * 1e3,
+                                          cpu_ms=(time.process_time() - c0) * 1e3,
                                           confidence=det.confidence, features=det.features,
                                           timing_ms=det.timing_ms, candidates=det.candidates)
                             if not removed:
@@ -258,6 +260,7 @@ def summarise(records: list[dict]) -> dict:
                    "recall": len(correct) / max(len(present), 1),
                    "false_positives": len(false_positives), "misses": len(present) - len(found)},
         "latency_ms": _stats([r["latency_ms"] for r in present]),
+        "cpu_ms": _stats([r["cpu_ms"] for r in present]),
         "latency_absent_ms": _stats([r["latency_ms"] for r in absent]),
         "stages_ms": {k: _stats([r["timing_ms"].get(k) for r in found]) for k in stages},
         "per_object": per_object,
@@ -294,6 +297,9 @@ def _rows(s: dict) -> dict:
         "locate + pose latency median (ms)": s["latency_ms"]["median"],
         "locate + pose latency p95 (ms)": s["latency_ms"]["p95"],
         "not-found latency median (ms)": s["latency_absent_ms"]["median"],
+        # the process's CPU time per query: what the latency is on an idle machine when the
+        # shared one is loaded (OpenCV and BLAS threads may count twice)
+        "locate + pose CPU time median / p95 (ms)": (s["cpu_ms"]["median"], s["cpu_ms"]["p95"]),
     }
 
 
