@@ -470,8 +470,10 @@ class Perception:
         state = np.array([[T_plane[0, 3], T_plane[1, 3], math.atan2(T_plane[1, 0], T_plane[0, 0])]])
         rng = np.random.default_rng(params.pose.seed)
         sample = q if len(q) <= params.pose.fine_points else q[rng.choice(len(q), params.pose.fine_points, replace=False)]
-        from .pose import scaled, states_to_world
+        from .pose import scaled, slide, states_to_world
 
+        if sigma > 0:   # a tray may sit centimetres off along an axis: score shifted copies
+            state = slide(model, view, plane.frame, state, pixels, pose_params)
         state, rmse, _ = planar_icp(model, sample, state, scaled(params.pose.fine_thresholds[-3:], pose_params),
                                     camera, params.pose.damping, visible=sigma > 0)
         T = states_to_world(plane.frame, state)[0]

@@ -57,6 +57,8 @@ class PoseParams:
     # a best coarse score below this: nothing like the model is there; the fine stage is skipped
     min_score: float = 0.15
     visible_coarse_max: int = 4     # hypotheses up to which the coarse ICP pairs camera-facing points
+    slide_radius: float = 0.15      # m: objects at least this large get the final slide search (`slide`)
+    slide_step: float = 0.02        # m
 
 
 def scaled(thresholds, params: PoseParams) -> tuple:
@@ -394,6 +396,25 @@ def estimate_resting(model: ObjectModel, view: View, plane_frame: np.ndarray, po
     return PoseEstimate(T, float(scores.score[best]), float(scores.fit[best]),
                         float(scores.coverage[best]), int(scores.visible[best]),
                         float(scores.depth_error[best]), float(rmse[best]), hypotheses, timing)
+
+
+def slide(model: ObjectModel, view: View, plane_frame: np.ndarray, state: np.ndarray, pixels: np.ndarray,
+          params: PoseParams = PoseParams()) -> np.ndarray:
+    """A large flat object (a tray: its rim is most of what a noisy depth shows above the table)
+    can settle a few centimetres along one of its axes, where ICP at noise-wide tolerances does
+    not reach the real rim. The (1, 3) state shifted on a 5 x 5 grid of slide_step along the
+    model's axes is scored by render-and-compare; the best is returned (the state itself unless
+    a shift scores better)."""
+    if model.radius < params.slide_radius:
+        return state
+    x, y, yaw = state[0]
+    c, s = math.cos(yaw), math.sin(yaw)
+    steps = [k * params.slide_step for k in (-2, -1, 0, 1, 2)]
+    shifts = [(dx, dy) for dx in steps for dy in steps]                 # (0, 0) included
+    states = np.array([[x + c * dx - s * dy, y + s * dx + c * dy, yaw] for dx, dy in shifts])
+    scores = render_compare(model, states_to_world(plane_frame, states), view, pixels, params,
+                            params.coarse_score_points)
+    return states[int(np.argmax(scores.score))][None]
 
 
 def track(model: ObjectModel, view: View, T_last: np.ndarray, points_world: np.ndarray,
