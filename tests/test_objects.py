@@ -43,8 +43,8 @@ EXPECTED_EXTENTS = {
     "duck_small": ((0.045, 0.026, 0.038), 0.005),
     "bottle_tall": ((0.073, 0.062, 0.206), 0.005),
     "bottle_short": ((0.079, 0.074, 0.171), 0.005),
-    "tray_large": ((0.300, 0.420, 0.030), 0.003),
-    "tray_small": ((0.260, 0.380, 0.030), 0.003),
+    "tray_large": ((0.320, 0.400, 0.030), 0.003),
+    "tray_small": ((0.240, 0.400, 0.030), 0.003),
     "table": ((TABLE.x_max - TABLE.x_min, TABLE.y_max - TABLE.y_min, TABLE.top_z), 1e-6),
 }
 

@@ -167,6 +167,10 @@ def sanitizer(radius: float = 0.034, shoulder_z: float = 0.118) -> Model:
 # --- tray: rounded-rectangle loft with a lip that widens into handles -------------------------
 
 def tray(half_x: float = 0.13, half_y: float = 0.17) -> Model:
+    """Trays of one kind differ in width (`half_x`), not in the span between their handles
+    (`half_y`): the category's hook hangs the fingertips 1.2 cm outside the end lips, so a
+    tray 1 cm longer put them on the lip (lift_tray expert: the 42 cm tray 0 of 5) and one
+    1 cm shorter leaves them too far out for the curl to reach under it."""
     corner, count = 0.03, 120
     height, lip, wall, floor, flare = 0.030, 0.004, 0.005, 0.005, 0.006
     points, normals = cad.rounded_rectangle(half_x, half_y, corner, count)
@@ -345,7 +349,7 @@ MODELS: dict[str, Callable[[], Model]] = {
     "toy": toy, "duck_big": lambda: toy(scaled(DUCK_PARTS, 1.15)), "duck_small": lambda: toy(SMALL_DUCK_PARTS),
     "sanitizer": sanitizer, "bottle_tall": lambda: sanitizer(0.031, 0.135),
     "bottle_short": lambda: sanitizer(0.037, 0.100),
-    "tray": tray, "tray_large": lambda: tray(0.14, 0.18), "tray_small": lambda: tray(0.12, 0.16),
+    "tray": tray, "tray_large": lambda: tray(0.15), "tray_small": lambda: tray(0.11),
     "cube": cube, "can": can, "book": book, "bowl": bowl, "table": table,
 }
 

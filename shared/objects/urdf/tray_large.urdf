@@ -8,9 +8,9 @@
       <spinning_friction value="0.001"/>
     </contact>
     <inertial>
-      <origin xyz="0 0 0.00830205" rpy="0 0 0"/>
+      <origin xyz="0 0 0.008340478" rpy="0 0 0"/>
       <mass value="0.55"/>
-      <inertia ixx="0.008116945" iyy="0.00460294" izz="0.012620576"
+      <inertia ixx="0.007388333" iyy="0.005191106" izz="0.012479188"
                ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>

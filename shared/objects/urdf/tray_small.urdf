@@ -8,9 +8,9 @@
       <spinning_friction value="0.001"/>
     </contact>
     <inertial>
-      <origin xyz="0 0 0.008832746" rpy="0 0 0"/>
+      <origin xyz="0 0 0.008836003" rpy="0 0 0"/>
       <mass value="0.45"/>
-      <inertia ixx="0.005365757" iyy="0.002844143" izz="0.008124546"
+      <inertia ixx="0.005914001" iyy="0.002451844" izz="0.008281055"
                ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
