@@ -121,18 +121,21 @@ def mug(radius: float = 0.041, height: float = 0.095, low: float = 0.016, high: 
 
 # --- sanitizer: lathe bottle with a nozzle swept out of the pump head -------------------------
 
-def sanitizer(radius: float = 0.034, shoulder_z: float = 0.118) -> Model:
+def sanitizer(radius: float = 0.034, shoulder_z: float = 0.118, neck: float = 0.0) -> Model:
     """Round pump bottle: body of `radius` up to `shoulder_z`, an elliptic shoulder to the
-    collar, the pump head on top; everything above the shoulder is the same for every bottle."""
+    collar, the pump head on top; everything above the shoulder is the same for every bottle
+    but the collar, `neck` longer. A taller bottle is taller in its neck, not its shoulder: the
+    bottle's side grasp stands the open thumb 6-9 cm above the palm's centre, beside the collar,
+    and a shoulder 1.7 cm higher met it on the way in and tipped the bottle."""
     count, nozzle_steps = 48, 2
-    lift = shoulder_z - 0.118                 # the pump parts ride on the shoulder
+    lift = shoulder_z - 0.118 + neck          # the pump parts ride on the shoulder and the neck
     nozzle_z = 0.176 + lift
     band_bottom = (0.0145, nozzle_z - 0.004)  # lowest ring of the hole the nozzle starts in
     shoulder = [(0.013 + (radius - 0.013) * np.cos(a), shoulder_z + 0.024 * np.sin(a))
                 for a in np.radians(np.arange(15, 91, 15))]
     parts = {
         "body": [(0.0, 0.0), (radius - 0.003, 0.0), (radius, 0.003), (radius, shoulder_z), *shoulder],
-        "collar": [(0.016, 0.142 + lift), (0.016, 0.158 + lift), (0.005, 0.158 + lift)],
+        "collar": [(0.016, 0.142 + lift - neck), (0.016, 0.158 + lift), (0.005, 0.158 + lift)],
         "stem": [(0.005, 0.168 + lift)],
         "head": [(0.0145, 0.168 + lift), band_bottom, (0.0145, nozzle_z),
                  (0.0145, nozzle_z + 0.004), (0.0145, 0.185 + lift), (0.0125, 0.1878 + lift),
@@ -347,7 +350,7 @@ MODELS: dict[str, Callable[[], Model]] = {
     "scanner_small": lambda: scanner((0.9, 0.92, 0.9)),
     "loopy": loopy, "plush_bear": lambda: plush(BEAR_PARTS), "plush_bunny": lambda: plush(BUNNY_PARTS),
     "toy": toy, "duck_big": lambda: toy(scaled(DUCK_PARTS, 1.15)), "duck_small": lambda: toy(SMALL_DUCK_PARTS),
-    "sanitizer": sanitizer, "bottle_tall": lambda: sanitizer(0.031, 0.135),
+    "sanitizer": sanitizer, "bottle_tall": lambda: sanitizer(0.031, 0.118, neck=0.017),
     "bottle_short": lambda: sanitizer(0.037, 0.100),
     "tray": tray, "tray_large": lambda: tray(0.15), "tray_small": lambda: tray(0.11),
     "cube": cube, "can": can, "book": book, "bowl": bowl, "table": table,

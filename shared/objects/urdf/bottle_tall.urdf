@@ -8,9 +8,9 @@
       <spinning_friction value="0.001"/>
     </contact>
     <inertial>
-      <origin xyz="6.2377e-05 1e-09 0.083025614" rpy="0 0.003048478 0"/>
+      <origin xyz="6.7558e-05 1e-09 0.078032342" rpy="0 0.00364545 0"/>
       <mass value="0.3"/>
-      <inertia ixx="0.000806558" iyy="0.000807085" izz="0.000134918"
+      <inertia ixx="0.000767074" iyy="0.000767643" izz="0.000131002"
                ixy="0" ixz="0" iyz="0"/>
     </inertial>
     <visual>
