@@ -7,6 +7,8 @@ import numpy as np
 
 from ofa.collect import collect
 from services.policy.dataset import Dataset
+from shared.objects.catalog import load_catalog
+from shared.objects.scenes import make_scene
 from shared.robot import description as d
 
 
@@ -20,7 +22,11 @@ def test_collect_records_the_first_attempt_after_start_up_and_resumes_after_it(t
     dataset = Dataset(out)
     assert dataset.num_episodes == 1
     meta = dataset.episodes[0]
-    assert meta["seed"] == 0 and meta["success"] and meta["object"] == "cup"
+    # the instance the scene drew, never the held-out one; T_m came from perception's estimate,
+    # whose error the demonstrator corrected (the camera's calibration error: millimetres)
+    assert meta["seed"] == 0 and meta["success"] and meta["object"] == make_scene("grasp_cup", "in", 0).target.name
+    assert not load_catalog().get(meta["object"]).held_out
+    assert 0.0 < meta["estimate_error_mm"] < 20.0
     episode = dataset.episode(0)
     frames = len(episode["action"])
     assert frames > 20
