@@ -171,9 +171,10 @@ def sanitizer(radius: float = 0.034, shoulder_z: float = 0.118, neck: float = 0.
 
 def tray(half_x: float = 0.13, half_y: float = 0.17) -> Model:
     """Trays of one kind differ in width (`half_x`), not in the span between their handles
-    (`half_y`): the category's hook hangs the fingertips 1.2 cm outside the end lips, so a
-    tray 1 cm longer put them on the lip (lift_tray expert: the 42 cm tray 0 of 5) and one
-    1 cm shorter leaves them too far out for the curl to reach under it."""
+    (`half_y`): the category's hook hangs the fingertips 1.2 cm outside the end lips, so on a
+    tray 2 cm longer (1 cm at each end) they came down on the lip (lift_tray expert: the 42 cm
+    tray failed 5 of 5), and on a shorter one they would hang further out than their 2-3 cm
+    curl reaches under the lip."""
     corner, count = 0.03, 120
     height, lip, wall, floor, flare = 0.030, 0.004, 0.005, 0.005, 0.006
     points, normals = cad.rounded_rectangle(half_x, half_y, corner, count)
