@@ -4,11 +4,14 @@
    match (the twin's flat colours) — why the depth is a disparity-domain model.
 2. SGBM on a randomly textured plane: the sub-pixel disparity error it reaches where it can match.
 3. The model on a plane at several distances: depth error vs distance.
-4. The model on task scenes: hole fraction; and the time of each part at 640x360.
+4. Occlusion: which pixels the partner camera cannot see, from its render and as the sim
+   computes it (from the camera's own render, continued past the border), on every task.
+5. The time of each part at 640x360 (``--timing``: this part only).
 """
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -20,9 +23,11 @@ import pybullet as p
 from services.sim import sensor as zed
 from services.sim.camera import render
 from services.sim.variation import frame_rng
-from services.sim.world import SimWorld
+from services.sim.world import SimWorld, keep_freed_memory
+from shared.config import CAMERA_HZ, PHYSICS_HZ
 from shared.geometry import make_transform
-from shared.objects.scenes import make_scene
+from shared.objects.scenes import make_scene, tasks
+from shared.robot import description as d
 from shared.robot.description import HEAD_CAMERA, camera_intrinsics
 
 W, H = 640, 360
@@ -89,9 +94,9 @@ def main():
         shape = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.01, 4, 4], rgbaColor=[0.8, 0.6, 0.4, 1],
                                     physicsClientId=c)
         wall = p.createMultiBody(0, -1, shape, basePosition=[z + 0.01, 0, 1], physicsClientId=c)
-        (lrgb, ldepth), (_, rdepth) = render(c, K, T_LEFT, W, H), render(c, K, T_RIGHT, W, H)
+        lrgb, ldepth = render(c, K, T_LEFT, W, H)
         gray = cv2.cvtColor(lrgb, cv2.COLOR_RGB2GRAY)
-        m = zed.stereo_depth(ldepth, rdepth, gray, K, HEAD_CAMERA.baseline, +1, np.random.default_rng(1))
+        m = zed.stereo_depth(ldepth, None, gray, K, HEAD_CAMERA.baseline, +1, np.random.default_rng(1))
         centre = (slice(90, 270), slice(200, 440))
         mm, tt = m[centre], ldepth[centre]
         ok = mm > 0
@@ -101,29 +106,118 @@ def main():
         p.removeBody(wall, physicsClientId=c)
     p.disconnect(c)
 
-    # 4. timings
-    world = SimWorld()
-    world.reset(make_scene("grasp_cup", "in", 1000))
-    poses = {n: world.camera_poses(n)[1] for n in ("left", "right")}
-    def timed(fn, n=10):
-        fn()
-        t = time.perf_counter()
-        for _ in range(n):
-            out = fn()
-        return (time.perf_counter() - t) / n * 1000, out
-    ms_left, (lrgb, ldepth) = timed(lambda: world._render(poses["left"]))
-    ms_right, (_, rdepth) = timed(lambda: world._render(poses["right"]))
-    frng = frame_rng(world.scene, "left", 0)
-    ms_rgb, _ = timed(lambda: zed.apply_rgb(lrgb, world.exposure, frng))
-    gray = cv2.cvtColor(lrgb, cv2.COLOR_RGB2GRAY)
-    ms_depth, _ = timed(lambda: zed.stereo_depth(ldepth, rdepth, gray, world.K, HEAD_CAMERA.baseline, 1, frng))
-    ms_sgbm, _ = timed(lambda: sgbm(lrgb, lrgb))
-    ms_all, _ = timed(lambda: world.render_cameras(("left",), 0))
-    print(f"640x360, {world.renderer}: render left {ms_left:.1f} ms, render right {ms_right:.1f} ms, "
-          f"RGB effects {ms_rgb:.1f} ms, stereo depth model {ms_depth:.1f} ms (SGBM itself: {ms_sgbm:.1f} ms); "
-          f"a left frame in all {ms_all:.1f} ms")
+
+def occlusion():
+    """Pixels the partner cannot see: from the partner's render vs reconstructed (sensor.matchable)."""
+    world = SimWorld(sensor="ideal")
+    w = world.camera_size[0]
+    m = round(zed.BEYOND_FRACTION * w)
+    rng = np.random.default_rng(0)
+    seen = rendered = reconstructed = only_rendered = only_reconstructed = 0
+    for task in sorted(tasks()):
+        for seed in (1000, 1001):
+            world.reset(make_scene(task, "in", seed))
+            for pose in range(3):   # the initial pose and two with the arms moved by up to 0.5 rad
+                q = d.initial_configuration().copy()
+                if pose:
+                    for side in d.SIDES:
+                        arm = d.arm_slice(side)
+                        q[arm] += rng.uniform(-0.5, 0.5, arm.stop - arm.start)
+                    world.teleport(q)
+                images = world.render_cameras(("left", "right"))
+                for name, partner, side in (("left", "right", 1), ("right", "left", -1)):
+                    depth = images[name].depth
+                    wide = world._render(world.camera_poses(name)[1], side * m)[1]
+                    beyond = wide[:, w:] if side > 0 else wide[:, :m]
+                    disparity = np.zeros_like(depth)
+                    np.divide(np.float32(FB), depth, out=disparity, where=depth > 0)
+                    a = ~zed.matchable(disparity, depth, images[partner].depth, FB, side) & (depth > 0)
+                    b = ~zed.matchable(disparity, depth, None, FB, side, beyond) & (depth > 0)
+                    seen += (depth > 0).sum()
+                    rendered, reconstructed = rendered + a.sum(), reconstructed + b.sum()
+                    only_rendered, only_reconstructed = only_rendered + (a & ~b).sum(), only_reconstructed + (b & ~a).sum()
     world.close()
+    print(f"occlusion, {len(tasks())} tasks x 2 seeds x 3 poses x 2 cameras: the partner cannot see "
+          f"{rendered / seen:.2%} of the pixels by its render, {reconstructed / seen:.2%} reconstructed; "
+          f"only by its render {only_rendered / seen:.3%}, only reconstructed {only_reconstructed / seen:.3%}")
+
+
+def pair_frame(world: SimWorld, seq: int):
+    """A zed2 left frame from both cameras' renders, with fresh per-frame noise."""
+    (rgb, depth), (_, right) = (world._render(world.camera_poses(n)[1]) for n in ("left", "right"))
+    rng = frame_rng(world.scene, "left", seq)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    return (zed.apply_rgb(rgb, world.exposure, rng),
+            zed.stereo_depth(depth, right, gray, world.K, HEAD_CAMERA.baseline, 1, rng))
+
+
+def timings(reps: int = 30):
+    """Each part of a camera frame at 640x360, interleaved, median (min) of ``reps``: wall time on
+    a shared machine wanders, so every figure comes from the same loop. "with the right render
+    and fresh noise" is a left frame the way the twin made it before the partner's view was
+    reconstructed and the noise came from a per-scene field (today's functions otherwise)."""
+    keep_freed_memory()   # as the sim service does
+    zed2, ideal = SimWorld(), SimWorld(sensor="ideal")
+    for world in (zed2, ideal):
+        world.reset(make_scene("grasp_cup", "in", 1000))
+    w = zed2.camera_size[0]
+    m = round(zed.BEYOND_FRACTION * w)
+    left, right = (zed2.camera_poses(n)[1] for n in ("left", "right"))
+    wide = zed2._render(left, m)
+    lrgb, ldepth, beyond = np.ascontiguousarray(wide[0][:, :w]), np.ascontiguousarray(wide[1][:, :w]), wide[1][:, w:]
+    gray = cv2.cvtColor(lrgb, cv2.COLOR_RGB2GRAY)
+    frng = frame_rng(zed2.scene, "left", 0)
+    rgb_noise, depth_noise = zed2.noise_field().sample(frng)
+    parts = {
+        "render left": lambda: zed2._render(left),
+        f"render left + {m} px past the border": lambda: zed2._render(left, m),
+        "render right": lambda: zed2._render(right),
+        "RGB effects": lambda: zed.apply_rgb(lrgb, zed2.exposure, rgb_noise),
+        "depth model": lambda: zed.stereo_depth(ldepth, None, gray, zed2.K, HEAD_CAMERA.baseline, 1, frng,
+                                                noise=depth_noise, beyond=beyond),
+        "SGBM itself": lambda: sgbm(lrgb, lrgb),
+        "a zed2 left frame": lambda: zed2.render_cameras(("left",), 0),
+        "a zed2 left frame with the right render and fresh noise": lambda: pair_frame(zed2, 0),
+        "an ideal left frame": lambda: ideal.render_cameras(("left",), 0),
+    }
+    steps = PHYSICS_HZ // CAMERA_HZ
+
+    def periods(world, depth_every=1):
+        """Three camera periods of the realtime sim (physics steps, the left frame, the right frame
+        every third period, depth_every as the sim's), per period."""
+        for k in range(3):
+            world.step(steps)
+            for name in ("left", "right") if k == 0 else ("left",):
+                world.render_cameras((name,), k, reuse_depth=k % depth_every != 0)
+
+    parts.update({
+        f"a realtime camera period ({steps} physics steps, the left frame, a right frame every third), zed2 x3":
+            lambda: periods(zed2),
+        "the same with depth_every 2, x3": lambda: periods(zed2, 2),
+        "the same, ideal, x3": lambda: periods(ideal),
+    })
+    times = {name: [] for name in parts}
+    for fn in parts.values():
+        fn()
+    for _ in range(reps):
+        for name, fn in parts.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t) * 1000)
+    for name, v in times.items():
+        if name.endswith("x3"):   # per camera period
+            times[name] = [t / 3 for t in v]
+    print(f"640x360, {zed2.renderer}, median (min) of {reps}; a camera period has {1000 / CAMERA_HZ:.1f} ms: " + "; ".join(
+        f"{name.removesuffix(', x3')} {np.median(v):.1f} ({min(v):.1f}) ms" for name, v in times.items()))
+    for world in (zed2, ideal):
+        world.close()
 
 
 if __name__ == "__main__":
-    main()
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--timing", action="store_true", help="the timings only")
+    args = parser.parse_args()
+    if not args.timing:
+        main()
+        occlusion()
+    timings()

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import rerun as rr
 
 from services.sim.revision import TWIN_REVISION
-from services.sim.world import SimWorld
+from services.sim.world import SimWorld, keep_freed_memory
 from shared import viz
 from shared.bus import Request, parse_json
 from shared.config import CAMERA_HZ, CONTROL_HZ, PHYSICS_HZ, load_config
@@ -43,12 +43,14 @@ class SimConfig:
     mode: str = "realtime"          # realtime | lockstep
     physics_hz: int = PHYSICS_HZ
     camera_hz: float = float(CAMERA_HZ)
-    right_camera_every: int = 3     # the right camera is published every n-th camera tick (5 Hz):
-                                    # nothing in the pipeline reads it. With the ideal sensor it is
-                                    # rendered only then (a stereo pair at CAMERA_HZ is more than a
-                                    # shared 2-core machine renders in real time); the zed2 sensor
-                                    # renders it every tick (the left depth is matched against it)
+    right_camera_every: int = 3     # the right camera is published (and rendered: the zed2 left
+                                    # depth does not need its render) every n-th camera tick, 5 Hz:
+                                    # nothing in the pipeline reads it, and a stereo pair at
+                                    # CAMERA_HZ is more than a shared 2-core machine renders in real time
     sensor: str = "zed2"            # zed2 (stereo depth, sensor noise) | ideal (perfect render: twin revision <= 2)
+    depth_every: int = 2            # realtime, zed2: a camera's stereo depth is computed on every n-th of
+                                    # its frames; the frames between carry its last stereo depth with
+                                    # their own RGB (docs/sim.md). Lockstep computes it on every frame
     calibration: str = "drawn"      # drawn (camera pose and joint zero offsets the pipeline does not know) | exact
     physics: str = "drawn"          # drawn (object mass, friction, restitution per scene) | nominal (the catalog's)
     state_hz: float = float(CONTROL_HZ)   # the robot service's control rate: a new state every tick
@@ -87,6 +89,7 @@ class SimNode(Service):
         self.frames_published = 0
         self.ticks_skipped = 0          # realtime: physics time dropped to keep up with the wall clock
         self.last_frames: dict[str, CameraFrame] = {}
+        self.frames_since_depth: dict[str, int] = {}   # per camera, frames since its stereo depth (realtime)
         self.wired = threading.Event()   # publishers declared: the world may start publishing
         self.world_thread = threading.Thread(target=self.run_world, name="world", daemon=True)
         self.world_ready = Future()
@@ -127,6 +130,7 @@ class SimNode(Service):
 
     def run_world(self) -> None:
         cfg = self.config
+        keep_freed_memory()   # the sim's own process: frames reuse the memory of the last ones
         try:
             world = SimWorld(cfg.physics_hz, (cfg.width, cfg.height), cfg.renderer, sensor=cfg.sensor,
                              calibration=cfg.calibration, physics=cfg.physics)
@@ -211,8 +215,12 @@ class SimNode(Service):
         seq = self.world.tick // self.camera_every
         due = [name for name in self.camera_pubs
                if not (name == "right" and seq % max(1, self.config.right_camera_every))]
-        images = self.world.render_cameras(due, seq)
+        every = max(1, self.config.depth_every) if self.config.mode == "realtime" else 1
+        reuse = [name for name in due if 0 < self.frames_since_depth.get(name, every) < every]
+        images = self.world.render_cameras(reuse, seq, reuse_depth=True) if reuse else {}
+        images.update(self.world.render_cameras([name for name in due if name not in reuse], seq))
         for name in due:
+            self.frames_since_depth[name] = self.frames_since_depth[name] + 1 if name in reuse else 1
             pub, img = self.camera_pubs[name], images[name]
             frame = CameraFrame(name, seq, self.world.time, img.rgb, img.depth, img.K, img.T_world_camera)
             self.last_frames[name] = frame
@@ -265,6 +273,7 @@ class SimNode(Service):
         def reset():
             self.pending_targets = None
             self.world.reset(scene)
+            self.frames_since_depth.clear()   # the new scene's first frames compute their depth
             self.resets += 1
             self.publish_observations(force_cameras=True)
             return self.scene_info()

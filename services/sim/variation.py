@@ -27,11 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.sim.revision import CALIBRATIONS
 from shared.objects.catalog import load_catalog
 from shared.objects.scenes import Scene
 from shared.robot import description as d
 
-CALIBRATION_MODES = ("drawn", "exact")
 PHYSICS_MODES = ("drawn", "nominal")
 
 # Head camera mount: hand-eye calibration of a stereo head against the arms typically leaves
@@ -119,8 +119,8 @@ EXACT = Calibration(np.eye(4), np.zeros(d.CANONICAL_DOF))
 
 
 def draw_calibration(scene: Scene, mode: str = "drawn") -> Calibration:
-    if mode not in CALIBRATION_MODES:
-        raise ValueError(f"calibration must be one of {CALIBRATION_MODES}, got {mode!r}")
+    if mode not in CALIBRATIONS:
+        raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {mode!r}")
     if mode == "exact":
         return EXACT
     rng = variation_rng(scene, "calibration")

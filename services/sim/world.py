@@ -22,6 +22,7 @@ scene's seed (services/sim/variation.py).
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import pkgutil
 from dataclasses import dataclass
@@ -33,8 +34,8 @@ import pybullet_data
 
 from services.sim import scene_loader, sensor as zed
 from services.sim.camera import render
-from services.sim.variation import (CALIBRATION_MODES, EXACT, PHYSICS_MODES, draw_calibration, draw_physics,
-                                    frame_rng)
+from services.sim.revision import CALIBRATIONS, SENSORS
+from services.sim.variation import EXACT, PHYSICS_MODES, draw_calibration, draw_physics, frame_rng, variation_rng
 from shared.config import PHYSICS_HZ
 from shared.objects.scenes import Scene
 from shared.robot import description as d
@@ -46,6 +47,21 @@ ARM_POSITION_GAIN = 0.3
 HAND_POSITION_GAIN = 0.5
 GEAR_MAX_FORCE = 50.0
 log = logging.getLogger("ofa.sim")
+
+
+def keep_freed_memory() -> None:
+    """Keep freed heap memory in this process (glibc malloc) instead of returning it to the
+    system: a zed2 frame allocates and frees ~40 MB of 1-3 MB arrays, and with glibc's default
+    trimming each one is faulted in afresh, page by page (a frame's depth model took 10 ms
+    instead of 7 here). For the sim service's process and the measurements; it costs up to
+    256 MB of resident memory the process keeps for reuse."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:   # not glibc: nothing to tune
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    libc.mallopt(m_mmap_threshold, 64 << 20)    # arrays up to 64 MB come from the heap …
+    libc.mallopt(m_trim_threshold, 256 << 20)   # … which keeps up to 256 MB free for the next frame
 
 
 @dataclass(frozen=True)
@@ -61,7 +77,7 @@ class SimWorld:
     def __init__(self, physics_hz: int = PHYSICS_HZ, camera_size: tuple[int, int] = d.HEAD_CAMERA.default_size,
                  renderer: str = "auto", sensor: str = "zed2", calibration: str = "drawn",
                  physics: str = "drawn"):
-        for value, allowed, what in ((sensor, zed.SENSORS, "sensor"), (calibration, CALIBRATION_MODES, "calibration"),
+        for value, allowed, what in ((sensor, SENSORS, "sensor"), (calibration, CALIBRATIONS, "calibration"),
                                      (physics, PHYSICS_MODES, "physics")):
             if value not in allowed:
                 raise ValueError(f"{what} must be one of {', '.join(allowed)}, got {value!r}")
@@ -69,6 +85,8 @@ class SimWorld:
         self.calibration = EXACT
         self.dynamics: dict = {}
         self.exposure = None
+        self._noise: zed.NoiseField | None = None
+        self._stereo_depth: dict[str, np.ndarray] = {}   # each camera's last zed2 depth (reuse_depth)
         self.physics_hz = physics_hz
         self.dt = 1.0 / physics_hz
         self.camera_size = camera_size
@@ -120,6 +138,8 @@ class SimWorld:
         self.bodies = scene_loader.load_scene(c, scene, self._textures,
                                               None if self.physics_mode == "nominal" else self.dynamics)
         self.exposure = zed.draw_exposure(scene)
+        self._noise = None   # the scene's sensor noise field, drawn at its first zed2 frame
+        self._stereo_depth = {}
         self.scene = scene
         self.lighting = scene_loader.camera_lighting(scene.lighting)
         self.tick = 0
@@ -255,40 +275,74 @@ class SimWorld:
         body = self.link_pose(d.HEAD_CAMERA_BODY)
         return nominal, body @ offset @ np.linalg.inv(body) @ nominal
 
-    def _render(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _render(self, T: np.ndarray, extend: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(rgb, depth) from ``T`` with the head camera's K; ``extend`` px more columns past the
+        right border (> 0) or the left one (< 0)."""
         w, h = self.camera_size
+        K = self.K
+        if extend < 0:
+            K = K.copy()
+            K[0, 2] -= extend
         engine = p.ER_BULLET_HARDWARE_OPENGL if self.renderer == "egl" else p.ER_TINY_RENDERER
-        return render(self.client, self.K, T, w, h, lighting=self.lighting,
+        return render(self.client, K, T, w + abs(extend), h, lighting=self.lighting,
                       near=0.05, far=d.HEAD_CAMERA.max_depth, renderer=engine)
 
     def render_camera(self, camera: str, seq: int | None = None) -> CameraImage:
-        """Render ``left`` or ``right`` of the head stereo pair at the current state (with the
-        zed2 sensor, both cameras render: each one's depth needs the other's view)."""
+        """Render ``left`` or ``right`` of the head stereo pair at the current state."""
         if camera not in ("left", "right"):
             raise KeyError(camera)
         return self.render_cameras((camera,), seq)[camera]
 
-    def render_cameras(self, cameras=("left", "right"), seq: int | None = None) -> dict[str, CameraImage]:
+    def render_cameras(self, cameras=("left", "right"), seq: int | None = None,
+                       reuse_depth: bool = False) -> dict[str, CameraImage]:
         """Render the named head cameras; ``seq`` numbers the frame (its noise stream; default
-        the physics tick). Published ``T_world_camera`` is the nominal pose."""
-        if not cameras:
-            return {}
+        the physics tick). Published ``T_world_camera`` is the nominal pose. With the zed2
+        sensor a camera's stereo depth needs no render of its partner: what the partner sees
+        is reconstructed from the camera's own render, continued past the image border on the
+        partner's side (sensor.matchable).
+
+        ``reuse_depth`` (zed2; the realtime sim's ``depth_every``): a camera whose stereo depth
+        was computed since the last reset gets that last stereo depth with its new RGB (the
+        depth model is skipped); otherwise (and with the ideal sensor) this is ignored."""
         seq = self.tick if seq is None else int(seq)
-        needed = ("left", "right") if self.sensor == "zed2" else tuple(cameras)
-        poses = {name: self.camera_poses(name) for name in needed}
-        renders = {name: self._render(true) for name, (_, true) in poses.items()}
+        w = self.camera_size[0]
         out = {}
         for name in cameras:
-            rgb, depth = renders[name]
-            if self.sensor == "zed2":
-                rng = frame_rng(self.scene, name, seq)
-                partner = "right" if name == "left" else "left"
-                gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-                rgb = zed.apply_rgb(rgb, self.exposure, rng)
-                depth = zed.stereo_depth(depth, renders[partner][1], gray, self.K, d.HEAD_CAMERA.baseline,
-                                         +1 if name == "left" else -1, rng)
-            out[name] = CameraImage(name, rgb, depth, self.K, poses[name][0])
+            nominal, true = self.camera_poses(name)
+            if self.sensor != "zed2":
+                rgb, depth = self._render(true)
+                out[name] = CameraImage(name, rgb, depth, self.K, nominal)
+                continue
+            rng = frame_rng(self.scene, name, seq)
+            rgb_noise, depth_noise = self.noise_field().sample(rng)
+            # The partner sits at +x of the left camera, -x of the right one: the render goes on
+            # past the border on its side, where the partner sees what this camera does not
+            # (rendered so whether or not the depth is computed: the frame's image is the same).
+            side = +1 if name == "left" else -1
+            m = round(zed.BEYOND_FRACTION * w)
+            rgb, depth = self._render(true, side * m)
+            image = slice(0, w) if side > 0 else slice(m, m + w)
+            rgb = np.ascontiguousarray(rgb[:, image])
+            if reuse_depth and name in self._stereo_depth:
+                out[name] = CameraImage(name, zed.apply_rgb(rgb, self.exposure, rgb_noise),
+                                        self._stereo_depth[name].copy(), self.K, nominal)
+                continue
+            beyond = depth[:, w:] if side > 0 else depth[:, :m]
+            depth = np.ascontiguousarray(depth[:, image])
+            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            rgb = zed.apply_rgb(rgb, self.exposure, rgb_noise)
+            depth = zed.stereo_depth(depth, None, gray, self.K, d.HEAD_CAMERA.baseline, side, rng,
+                                     noise=depth_noise, beyond=beyond)
+            self._stereo_depth[name] = depth.copy()
+            out[name] = CameraImage(name, rgb, depth, self.K, nominal)
         return out
+
+    def noise_field(self) -> zed.NoiseField:
+        """The scene's unit sensor-noise field (sensor.NoiseField), from the scene's seed."""
+        if self._noise is None:
+            w, h = self.camera_size
+            self._noise = zed.NoiseField(variation_rng(self.scene, "sensor noise"), (h, w))
+        return self._noise
 
     def variation(self) -> dict:
         """The scene's drawn variation (ground truth: for scoring and analysis, never the pipeline)."""
