@@ -185,7 +185,9 @@ def segmentation(world: SimWorld, T_world_camera) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def world():
-    w = SimWorld(renderer="tiny")
+    # The box is computed from the reported joints and the nominal camera, the silhouette rendered
+    # there: the geometry compared needs the twin without its calibration error.
+    w = SimWorld(renderer="tiny", sensor="ideal", calibration="exact")
     yield w
     w.close()
 
