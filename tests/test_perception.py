@@ -318,3 +318,45 @@ def test_the_bench_reports_both_sensors_side_by_side():
     assert zed2["calibration_mm"]["median"] == ideal["calibration_mm"]["median"] > 0   # the same scene, the same error
     assert "| metric | ideal | zed2 | ratio | goal |" in result["report"]
     assert {r["sensor"] for r in result["records"]} == {"ideal", "zed2"}
+
+
+def test_a_lifted_object_is_tracked_on_the_stereo_camera(perception):
+    """The VERIFY stage's evidence on the ZED2-like sensor: the demonstrator grasps and lifts
+    the plush toy while perception tracks it three times a second from its previous answer
+    (with the joints of that sighting), as the perception node does for `"track": true`.
+    Every tracked pose of the lifted toy is within 1 cm of the truth seen through the nominal
+    camera (a fifth of the 5 cm lift VERIFY judges; 2-3 mm median, 6 mm at most measured;
+    before the track read the cleaned depth with noise-scaled tolerances, it fell back to the
+    table search on half the frames), and none is lost or found by the table search."""
+    from ofa.rollout import run_expert_episode
+    from services.sim.world import SimWorld
+    from shared.geometry import transform_from_pose
+    from shared.messages import CameraFrame
+
+    world, looks, due = SimWorld(sensor="zed2", calibration="drawn"), [], [0.0]
+
+    def on_step(k, step, robot):
+        if step.segment in ("arrive", "descend", "approach") or world.time < due[0]:
+            return
+        due[0] = world.time + 0.33
+        image, toy = world.render_camera("left"), world.object_poses()["loopy"]
+        nominal, true = world.camera_poses("left")
+        frame = CameraFrame("left", k, world.time, image.rgb, image.depth, image.K, image.T_world_camera)
+        looks.append((frame, world.joint_state()[0],
+                      nominal @ np.linalg.inv(true) @ transform_from_pose(toy["position"], toy["quaternion_xyzw"])))
+
+    try:
+        assert run_expert_episode(world, "catch_loopy", 0, on_step=on_step)["success"]
+    finally:
+        world.close()
+    _, joints_last, T_last = looks[0]            # the toy as the grasp closes: the track's start
+    rest_z, lifted = T_last[2, 3], 0
+    for frame, joints, T_true in looks[1:]:
+        detection = perception.track(frame, "loopy", T_last, joints, joints_last=joints_last)
+        assert "track_lost" not in detection.timing_ms                # not the search on the table
+        error = np.linalg.norm(detection.T_world_object[:3, 3] - T_true[:3, 3])
+        if T_true[2, 3] - rest_z > 0.03:
+            lifted += 1
+            assert error < 0.01, f"{error * 1e3:.1f} mm off at {T_true[2, 3] - rest_z:.3f} m up"
+        T_last, joints_last = detection.T_world_object, joints
+    assert lifted >= 3

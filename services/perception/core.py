@@ -307,18 +307,18 @@ class Perception:
         for in each hand: a grasped object travels with the palm, so the search starts from the
         last pose moved rigidly with each palm since then (`joints_last`, the joints when it was
         seen), then from the last pose put in front of each palm. Only then comes the full
-        search on the table (`pose`), which fails for an object that is no longer on it."""
+        search on the table (`pose`), which fails for an object that is no longer on it.
+
+        A noisy (stereo) depth is cleaned as the segmentation cleans it, but only in the window
+        around each start (`_track_window`), and the fit's tolerances scale with its noise."""
+        from .segmentation import measure_noise
+
         model = self.model(name)
         t0 = time.perf_counter()
         T_last = np.asarray(T_last, dtype=np.float64)
-        depth = np.asarray(frame.depth)
-        from .segmentation import world_points
-
-        points = world_points(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
-        valid = depth.reshape(-1) > 0
-        view = View(depth, np.asarray(frame.K), np.asarray(frame.T_world_camera))
+        raw_noise = measure_noise(np.asarray(frame.depth))    # a of the raw depth, whole frame
         for T_start in self._track_starts(model, T_last, joints, joints_last):
-            detection = self._track_from(model, frame, view, points, valid, T_start, joints, min_score, t0)
+            detection = self._track_from(model, frame, T_start, joints, min_score, t0, raw_noise)
             if detection is not None:
                 return detection
         detection = self.pose(frame, name, joints, instance=True)
@@ -356,25 +356,74 @@ class Perception:
             return self._palm_kinematics.frame_poses(np.asarray(joints, dtype=np.float64),
                                                      [d.palm_frame(s) for s in d.SIDES])
 
-    def _track_from(self, model, frame, view, points, valid, T_start, joints, min_score, t0) -> Detection | None:
+    def _track_window(self, frame, centre: np.ndarray, reach: float, raw_noise: float):
+        """(view, pixels, points, a) for the ball of radius `reach` about `centre` (world): the
+        image window it projects into (all of the image when the camera is inside it), its
+        pixels with depth (flat indices) and their world points, and the depth noise a of
+        sigma = a z² (0: exact depth). A noisy depth (`raw_noise`, the raw frame's a, at least
+        the segmentation's noise floor) is cleaned in the window only (`clean_depth`: the
+        bilateral smoothing, flying pixels and isolated returns dropped); the view's depth is
+        that window's, with no return elsewhere (neutral in render-and-compare)."""
+        from .segmentation import clean_depth, measure_noise, pixel_points
+
+        seg = self.params.segmentation
+        depth = np.asarray(frame.depth)
+        K, T_wc = np.asarray(frame.K), np.asarray(frame.T_world_camera)
+        h, w = depth.shape
+        c = (centre - T_wc[:3, 3]) @ T_wc[:3, :3]                    # in the camera
+        pad = seg.smooth_px // 2 + 2                                 # the filters' reach
+        if c[2] - reach <= 0.05:
+            u0, v0, u1, v1 = 0, 0, w, h
+        else:
+            r = reach / (c[2] - reach)                                # tan of the ball's half angle, at least
+            u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
+            ru, rv = K[0, 0] * r * (1 + abs(c[0] / c[2])) + pad, K[1, 1] * r * (1 + abs(c[1] / c[2])) + pad
+            u0, u1 = int(max(math.floor(u - ru), 0)), int(min(math.ceil(u + ru) + 1, w))
+            v0, v1 = int(max(math.floor(v - rv), 0)), int(min(math.ceil(v + rv) + 1, h))
+            if u0 >= u1 or v0 >= v1:
+                return None, np.zeros(0, np.int64), np.zeros((0, 3)), 0.0
+        noise = 0.0
+        if raw_noise >= seg.noise_floor:
+            window, _ = clean_depth(depth[v0:v1, u0:u1], seg, noise=raw_noise)
+            noise = measure_noise(window)
+            if noise <= 0.0:          # too few pixels to measure: about what smoothing leaves
+                noise = 0.5 * raw_noise
+            noise = max(noise, seg.noise_floor)
+            cleaned = np.zeros((h, w), dtype=np.float32)
+            cleaned[v0:v1, u0:u1] = window
+            depth = cleaned
+        rows = np.arange(v0, v1)[:, None] * w + np.arange(u0, u1)[None, :]
+        pixels = rows.reshape(-1)
+        pixels = pixels[depth.reshape(-1)[pixels] > 0]
+        return View(depth, K, T_wc), pixels, pixel_points(depth, K, T_wc, pixels), noise
+
+    def _track_from(self, model, frame, T_start, joints, min_score, t0, raw_noise) -> Detection | None:
         reach = model.diameter / 2 + 0.03
         centre = T_start[:3, :3] @ np.array([0.0, 0.0, model.height / 2]) + T_start[:3, 3]
-        near = valid & (np.linalg.norm(points - centre, axis=1) < reach)
-        if self.robot_mask is not None and joints is not None:
-            idx = np.flatnonzero(near)
-            near[idx[self.robot_mask.contains(joints, points[idx])]] = False
-        # drop the support surface under a resting object: points below its bottom face
-        idx = np.flatnonzero(near)
-        local_z = (points[idx] - T_start[:3, 3]) @ T_start[:3, 2]
-        pixels = idx[local_z > self.params.segmentation.min_height]
+        view, pixels, points, noise = self._track_window(frame, centre, reach, raw_noise)
+        near = np.linalg.norm(points - centre, axis=1) < reach
+        pixels, points = pixels[near], points[near]
         if len(pixels) < self.params.segmentation.min_points:
             return None
-        estimate = track(model, view, T_start, points[pixels], pixels, self.params.pose)
+        ranges = view.depth.reshape(-1)[pixels].astype(np.float64)
+        sigma = float(noise * np.median(ranges) ** 2)
+        if self.robot_mask is not None and joints is not None:
+            keep = ~self.robot_mask.contains(joints, points)
+            pixels, points = pixels[keep], points[keep]
+        # drop the support surface under a resting object: points below its bottom face (and
+        # within the depth noise of it)
+        local_z = (points - T_start[:3, 3]) @ T_start[:3, 2]
+        keep = local_z > max(self.params.segmentation.min_height, self.params.segmentation.noise_k * sigma)
+        pixels, points = pixels[keep], points[keep]
+        if len(pixels) < self.params.segmentation.min_points:
+            return None
+        pose_params = dataclasses.replace(self.params.pose, noise=sigma)
+        estimate = track(model, view, T_start, points, pixels, pose_params)
         if estimate.score < min_score:
             return None
-        on_model = self._on_model(model, estimate.T_world_object, points[pixels])
+        on_model = self._on_model(model, estimate.T_world_object, points)
         mask = pixels[on_model] if on_model.any() else pixels
-        features = {"score": estimate.score, "mode": "track"}
+        features = {"score": estimate.score, "mode": "track", "noise_mm": sigma * 1e3}
         return Detection(model.name, estimate.score, mask, frame.depth.shape[1], frame.depth.shape[0], estimate,
                          features, {"track": (time.perf_counter() - t0) * 1e3})
 

@@ -23,7 +23,9 @@ In the spirit of FoundationPose's model-based mode, on a CPU budget:
    reported in its canonical symmetric equivalent (ObjectModel.canonical_rotation).
 
 `track` refines a previous pose with 6-DoF point-to-plane ICP (no plane assumption: the
-object may be in the hand) and scores it the same way.
+object may be in the hand) and scores it the same way. With a noisy depth its inlier distances
+and render tolerances scale with the noise, its pairs are camera-facing, and a body of
+revolution whose axis the points leave unconstrained is searched along it (`search_weak`).
 """
 
 from __future__ import annotations
@@ -59,6 +61,12 @@ class PoseParams:
     visible_coarse_max: int = 4     # hypotheses up to which the coarse ICP pairs camera-facing points
     slide_radius: float = 0.15      # m: objects at least this large get the final slide search (`slide`)
     slide_step: float = 0.02        # m
+    # tracking on a noisy depth: the search along a body of revolution's axis (`search_weak`)
+    weak_ratio: float = 0.15        # eigenvalue below this x the largest: a weak direction
+    weak_steps: int = 4             # grid steps each way
+    weak_step: float = 0.004        # m, at least (and sigma, and weak_step_radius x radius)
+    weak_step_radius: float = 0.05
+    violation_weight: float = 3.0   # in that search a see-through point costs this many times its share
 
 
 def scaled(thresholds, params: PoseParams) -> tuple:
@@ -223,14 +231,26 @@ def _se3_exp(delta: np.ndarray) -> np.ndarray:
 
 
 def icp_6dof(model: ObjectModel, q_world: np.ndarray, T: np.ndarray, thresholds,
-             camera: np.ndarray, damping: float = 1e-6) -> tuple[np.ndarray, float, float]:
+             camera: np.ndarray, damping: float = 1e-6,
+             visible: bool = False) -> tuple[np.ndarray, float, float, np.ndarray]:
     """Point-to-plane ICP of world points onto the model from pose T (model in world); pairs
-    with a model normal facing away from the camera (world centre `camera`) are ignored."""
+    with a model normal facing away from the camera (world centre `camera`) are ignored.
+    Returns the pose, the inlier RMSE, the inlier fraction and the last iteration's normal
+    matrix JᵀJ (6 x 6, translation then rotation, in the model frame: what the points constrain).
+
+    `visible`: correspondences only among the model points that face the camera at the current
+    pose (a KD-tree over them, rebuilt each iteration), as `planar_icp` does for a noisy depth:
+    a point of a thin wall that the noise put behind it is paired with the wall's outer face,
+    not dropped for the inner one. A body of revolution's spin about its axis is held
+    (unobservable; its reported rotation is the canonical one anyway)."""
     T = np.array(T, dtype=np.float64)
-    rmse, frac = math.inf, 0.0
+    rmse, frac, JtJ = math.inf, 0.0, np.zeros((6, 6))
     for threshold in thresholds:
         m = (q_world - T[:3, 3]) @ T[:3, :3]
-        idx = model.nearest(m)
+        if visible:
+            idx = _visible_nearest(_front_trees_6dof(model, T, camera), m[None], threshold)[0]
+        else:
+            idx = model.nearest(m)
         ok = idx >= 0
         p = model.icp_points[np.where(ok, idx, 0)]
         n = model.icp_normals[np.where(ok, idx, 0)]
@@ -238,13 +258,25 @@ def icp_6dof(model: ObjectModel, q_world: np.ndarray, T: np.ndarray, thresholds,
         facing = ((q_world - camera) * (n @ T[:3, :3].T)).sum(axis=1) < 0
         w = ok & facing & (np.linalg.norm(d, axis=1) < threshold)
         if w.sum() < 6:
-            return T, math.inf, 0.0
+            return T, math.inf, 0.0, np.zeros((6, 6))
         r = (d * n).sum(axis=1)[w]
         J = np.hstack([n[w], np.cross(m[w], n[w])])
-        delta = np.linalg.solve(J.T @ J + damping * np.eye(6), J.T @ r)
+        if model.yaw_period == 0.0:
+            J[:, 5] = 0.0
+        JtJ = J.T @ J
+        delta = np.linalg.solve(JtJ + damping * np.eye(6), J.T @ r)
         T = T @ _se3_exp(delta)
         rmse, frac = float(np.sqrt((r * r).mean())), float(w.mean())
-    return T, rmse, frac
+    return T, rmse, frac, JtJ
+
+
+def _front_trees_6dof(model: ObjectModel, T: np.ndarray, camera: np.ndarray) -> list:
+    """[(indices of the ICP points facing the camera at pose T, their KD-tree)]."""
+    from scipy.spatial import cKDTree
+
+    cam_model = (camera - T[:3, 3]) @ T[:3, :3]
+    front = np.flatnonzero(((model.icp_points - cam_model) * model.icp_normals).sum(axis=1) < 0)
+    return [(front, cKDTree(model.icp_points[front]) if len(front) else None)]
 
 
 # --- render and compare ----------------------------------------------------------------------------
@@ -417,15 +449,59 @@ def slide(model: ObjectModel, view: View, plane_frame: np.ndarray, state: np.nda
     return states[int(np.argmax(scores.score))][None]
 
 
+def weak_directions(JtJ: np.ndarray, ratio: float) -> np.ndarray:
+    """(k, 3) unit translations (model frame) that the ICP's points constrain least: the
+    eigenvectors of the translation's information with the rotation marginalised out (the
+    Schur complement of JᵀJ) whose eigenvalue is below `ratio` x the largest (at most two)."""
+    A_tt, A_tr, A_rr = JtJ[:3, :3], JtJ[:3, 3:], JtJ[3:, 3:]
+    scale = max(float(np.trace(JtJ)), 1e-12)
+    S = A_tt - A_tr @ np.linalg.solve(A_rr + 1e-6 * scale * np.eye(3), A_tr.T)
+    values, vectors = np.linalg.eigh(S)
+    weak = values < ratio * max(values[-1], 1e-12)
+    weak[2] = False                                   # the strongest is never weak
+    return vectors[:, weak].T
+
+
+def search_weak(model: ObjectModel, view: View, T: np.ndarray, JtJ: np.ndarray, pixels: np.ndarray,
+                params: PoseParams = PoseParams()) -> np.ndarray:
+    """A noisy depth can leave a body of revolution's translation along its axis nearly
+    unconstrained: only a cup's rim says where it is along it, and the noise scattered about
+    the rim's edge pulls the model along the axis (1.6 cm on a frame of the twin's stereo
+    depth). When the axis is among the ICP's weak directions (`weak_directions`), shifts of T
+    along it (a grid of `weak_steps` each way, steps of max(`weak_step`, sigma,
+    `weak_step_radius` x the footprint radius)) are scored by render-and-compare, each point
+    that sees through the model (a violation) costing `violation_weight` times its share of
+    the score: a model shifted past the rim puts its points over what lies behind the rim.
+    The best is returned (T itself unless a shift scores better). Other objects are left as
+    the ICP put them (on the scanner the search moved a right pose by 5-10 mm)."""
+    if model.yaw_period != 0.0:
+        return T
+    axis = np.array([0.0, 0.0, 1.0])
+    if not any(abs(d @ axis) > 0.9 for d in weak_directions(JtJ, params.weak_ratio)):
+        return T
+    step = max(params.weak_step, params.noise, params.weak_step_radius * model.radius)
+    shifts = np.arange(-params.weak_steps, params.weak_steps + 1) * step        # along the axis
+    poses = np.repeat(T[None], len(shifts), axis=0)
+    poses[:, :3, 3] += shifts[:, None] * T[:3, 2]
+    scores = render_compare(model, poses, view, pixels, params, params.coarse_score_points)
+    criterion = scores.score - params.violation_weight * scores.violations / np.maximum(scores.visible, 1)
+    return poses[int(np.argmax(criterion))]
+
+
 def track(model: ObjectModel, view: View, T_last: np.ndarray, points_world: np.ndarray,
           pixels: np.ndarray, params: PoseParams = PoseParams()) -> PoseEstimate:
-    """Refine the previous pose T_last with 6-DoF ICP on nearby points, then score it."""
+    """Refine the previous pose T_last with 6-DoF ICP on nearby points, then score it. With a
+    noisy depth (`params.noise`) the inlier distances are at least `noise_k` sigma, the pairs
+    are camera-facing (`icp_6dof`'s `visible`) and render-and-compare's tolerances scale."""
     import time
 
     t0 = time.perf_counter()
     rng = np.random.default_rng(params.seed)
-    T, rmse, _ = icp_6dof(model, _subsample(points_world, params.fine_points, rng), T_last,
-                          scaled(params.track_thresholds, params), view.T_world_camera[:3, 3], params.damping)
+    T, rmse, _, JtJ = icp_6dof(model, _subsample(points_world, params.fine_points, rng), T_last,
+                               scaled(params.track_thresholds, params), view.T_world_camera[:3, 3], params.damping,
+                               visible=params.noise > 0)
+    if params.noise > 0 and np.isfinite(rmse):
+        T = search_weak(model, view, T, JtJ, pixels, params)
     scores = render_compare(model, T[None], view, pixels, params)
     T = T.copy()
     T[:3, :3] = model.canonical_rotation(T[:3, :3])

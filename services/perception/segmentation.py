@@ -151,10 +151,12 @@ def measure_noise(depth: np.ndarray, step: int = 4) -> float:
     return float(1.4826 * np.median(np.abs(second[small])) / math.sqrt(6.0))
 
 
-def clean_depth(depth: np.ndarray, params: "SegmentationParams") -> tuple[np.ndarray, float]:
+def clean_depth(depth: np.ndarray, params: "SegmentationParams",
+                noise: float | None = None) -> tuple[np.ndarray, float]:
     """(cleaned depth, a): a noisy (stereo) depth smoothed edge-preservingly, with the pixels on
-    depth steps (flying pixels) and isolated returns removed; a noise-free one unchanged."""
-    a = measure_noise(depth)
+    depth steps (flying pixels) and isolated returns removed; a noise-free one unchanged.
+    `noise`: the raw depth's a when already measured (on the whole frame, for a crop of it)."""
+    a = measure_noise(depth) if noise is None else noise
     if a < params.noise_floor:
         return depth, a
     d = np.ascontiguousarray(depth, dtype=np.float32)
@@ -180,6 +182,15 @@ def world_points(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray) -
     R, t = np.asarray(T_world_camera[:3, :3], dtype=np.float64), T_world_camera[:3, 3]
     dirs = _ray_directions(h, w, np.asarray(K, dtype=np.float64).tobytes(), R.tobytes())
     return dirs * depth.astype(np.float64).reshape(-1, 1) + t
+
+
+def pixel_points(depth: np.ndarray, K: np.ndarray, T_world_camera: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(n, 3) world points of the flat pixel indices `pixels` (the same values as
+    `world_points(...)[pixels]`, without back-projecting the whole frame)."""
+    h, w = depth.shape
+    R, t = np.asarray(T_world_camera[:3, :3], dtype=np.float64), T_world_camera[:3, 3]
+    dirs = _ray_directions(h, w, np.asarray(K, dtype=np.float64).tobytes(), R.tobytes())
+    return dirs[pixels] * depth.reshape(-1)[pixels].astype(np.float64)[:, None] + t
 
 
 @functools.lru_cache(maxsize=4)
