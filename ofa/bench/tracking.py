@@ -1,4 +1,4 @@
-"""Tracking during a grasp (docs/perception.md, "Tracking"): ``python -m services.perception.measure_tracking``.
+"""Tracking during a grasp (docs/perception.md, "Tracking"): ``python -m ofa.bench.tracking``.
 
 The scripted demonstrator (``ofa.rollout.run_expert_episode``, T_m from the planner on
 perception's estimate, as ``ofa collect`` runs it) grasps and lifts the task's object in the
