@@ -112,7 +112,9 @@ def wait_for_stage(bus, stage: str, timeout: float = 120.0):
 
 def test_one_task_at_a_time_and_abort_holds_the_robot(runtime):
     bus = runtime.bus
-    reset(bus, 1001)
+    # seed 1005: a scene the pipeline gets to MOVE on (on 1001 perception misses the tall cup
+    # under that scene's calibration error, docs/perception.md; the abort is this test's point)
+    reset(bus, 1005)
     thread, box = run_in_thread(runtime.options.zenoh_endpoint, {"task": "grasp_cup"})
     wait_for_stage(bus, "MOVE")
     busy = plain_zenoh_task(runtime.options.zenoh_endpoint, {"task": "grasp_cup"}, timeout=10)
