@@ -332,7 +332,7 @@ def cmd_demo(args) -> int:
     from shared.log import setup_logging
 
     setup_logging("demo")
-    return run_demo(args.run_id or new_run_id(), Path(args.runs), seed=args.seed)
+    return run_demo(args.run_id or new_run_id(), Path(args.runs), mode=args.mode, seed=args.seed)
 
 
 def cmd_collect(args) -> int:
@@ -605,6 +605,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=DEMO_SEED,
                    help=f"the Grasp Cup scene (default {DEMO_SEED}; showcase seeds {SHOWCASE_SEEDS.start}…: "
                         f"scenes no demonstration or evaluation used)")
+    # lockstep: on a 2-core machine the revision-3 sim (stereo depth, sensor noise) falls behind the
+    # wall clock with the whole pipeline running, and the realtime demo then fails more often than not
+    p.add_argument("--mode", choices=["lockstep", "realtime"], default="lockstep",
+                   help="sim time: lockstep (default; the sim waits for the pipeline) or realtime (the wall clock)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("bench", help="benchmarks, side by side in one run")

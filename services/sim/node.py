@@ -48,7 +48,7 @@ class SimConfig:
                                     # nothing in the pipeline reads it, and a stereo pair at
                                     # CAMERA_HZ is more than a shared 2-core machine renders in real time
     sensor: str = "zed2"            # zed2 (stereo depth, sensor noise) | ideal (perfect render: twin revision <= 2)
-    depth_every: int = 2            # realtime, zed2: a camera's stereo depth is computed on every n-th of
+    depth_every: int = 1            # realtime, zed2: a camera's stereo depth is computed on every n-th of
                                     # its frames; the frames between carry its last stereo depth with
                                     # their own RGB (docs/sim.md). Lockstep computes it on every frame
     calibration: str = "drawn"      # drawn (camera pose and joint zero offsets the pipeline does not know) | exact
