@@ -196,27 +196,23 @@ def test_unknown_names_list_the_known_ones():
     assert normalize_name(" The  Hand-Sanitizer ") == "hand sanitizer"
 
 
-def test_catalog_validation(tmp_path):
-    text = CATALOG_PATH.read_text().replace('"mass": 0.3, "rgba": [0.72',
-                                            '"mass": -1, "rgba": [0.72')
-    (tmp_path / "catalog.json").write_text(text)
-    with pytest.raises(ValueError, match="'mug': mass must be positive"):
-        load_catalog(tmp_path / "catalog.json", check_files=False)
-    text = CATALOG_PATH.read_text().replace('"aliases": ["teddy"', '"aliases": ["loopy", "teddy"')
-    (tmp_path / "catalog.json").write_text(text)
-    with pytest.raises(ValueError, match="alias 'loopy' names both"):
-        load_catalog(tmp_path / "catalog.json", check_files=False)
-    text = CATALOG_PATH.read_text().replace('"aliases": ["teddy"', '"aliases": ["stuffed toy", "teddy"')
-    (tmp_path / "catalog.json").write_text(text)
-    with pytest.raises(ValueError, match="alias 'stuffed toy' of 'plush_bear' is a kind word"):
-        load_catalog(tmp_path / "catalog.json", check_files=False)
-    text = CATALOG_PATH.read_text().replace('"looks": ["white"], "held_out": true', '"looks": ["white"], "held_out": false')
-    (tmp_path / "catalog.json").write_text(text)
-    with pytest.raises(ValueError, match="kind 'plush toy' needs exactly one held_out instance"):
-        load_catalog(tmp_path / "catalog.json", check_files=False)
-    text = CATALOG_PATH.read_text().replace('"compliance": {"stiffness": ', '"compliance": {"stiffness": -')
-    (tmp_path / "catalog.json").write_text(text)
-    with pytest.raises(ValueError, match="'loopy': compliance needs a positive stiffness"):
+# (text in catalog.json, what it becomes, the error that names the problem)
+BROKEN_CATALOGS = [
+    ('"mass": 0.3, "rgba": [0.72', '"mass": -1, "rgba": [0.72', "'mug': mass must be positive"),
+    ('"aliases": ["teddy"', '"aliases": ["loopy", "teddy"', "alias 'loopy' names both"),
+    ('"aliases": ["teddy"', '"aliases": ["stuffed toy", "teddy"', "alias 'stuffed toy' of 'plush_bear' is a kind word"),
+    ('"looks": ["white"], "held_out": true', '"looks": ["white"], "held_out": false',
+     "kind 'plush toy' needs exactly one held_out instance"),
+    ('"compliance": {"stiffness": ', '"compliance": {"stiffness": -', "'loopy': compliance needs a positive stiffness"),
+]
+
+
+@pytest.mark.parametrize("old, new, message", BROKEN_CATALOGS)
+def test_catalog_validation(tmp_path, old, new, message):
+    text = CATALOG_PATH.read_text()
+    assert old in text
+    (tmp_path / "catalog.json").write_text(text.replace(old, new))
+    with pytest.raises(ValueError, match=message):
         load_catalog(tmp_path / "catalog.json", check_files=False)
 
 
