@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from deploy.graph import EVALUATOR_IDENTITY, GRAPH
 from ofa.runtime import lockstep_runtime
-from services.policy.ablation import IMAGE_ABLATIONS
+from services.policy.ablation import IMAGE_ABLATIONS, IMAGES_SEEN
 from shared.errors import OfaError
 from shared.objects.scenes import EVAL_SEED, TableLook, target_name, task_spec
 from shared.success import SuccessDetector
@@ -85,7 +85,6 @@ class GroundTruthWatcher:
 
 
 RECORD_CHOICES = ("failures", "all", "none")
-IMAGES_SEEN = {"grey": "grey", "shuffle": "another episode's"}   # the policy's reply under each ablation
 
 
 def wants_recording(record: str, success: bool) -> bool:

@@ -88,3 +88,15 @@ def test_the_model_receives_the_ablated_image_in_a_closed_loop_run(kind):
             assert received[0].std() > 5     # a real crop: the table, the hand
     finally:
         world.close()
+
+
+def test_a_run_says_which_images_its_model_saw():
+    shuffle = ImageAblation("shuffle")
+    shuffle.begin_run()
+    shuffle.apply(observation(1))
+    assert shuffle.images_seen == "camera"             # the donor run sees its own
+    shuffle.begin_run()
+    assert shuffle.images_seen == "another episode's"
+    grey = ImageAblation("grey")
+    grey.begin_run()
+    assert grey.images_seen == "grey" and ImageAblation().images_seen == "camera"

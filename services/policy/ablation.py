@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 IMAGE_ABLATIONS = ("none", "grey", "shuffle")
+IMAGES_SEEN = {"none": "camera", "grey": "grey", "shuffle": "another episode's"}   # a run's reply says which
 GREY = 128
 
 
@@ -30,6 +31,11 @@ class ImageAblation:
         self._donor: list[np.ndarray] = []     # the previous run's images, by chunk
         self._current: list[np.ndarray] = []   # this run's, the next run's donor
         self.ablated = False                   # whether the current run's images are replaced
+
+    @property
+    def images_seen(self) -> str:
+        """What the model saw in the current run: its camera's images, or the ablation's."""
+        return IMAGES_SEEN[self.kind if self.ablated else "none"]
 
     @property
     def has_donor(self) -> bool:

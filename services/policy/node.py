@@ -306,15 +306,9 @@ class PolicyNode(Service):
             raise RequestError(f"policy run stopped: {result.error}", code=code, task=self.task, **result.to_json())
         if result.stopped == "aborted":
             self.bus.query(self.keys.robot_hold, {}, timeout=5.0)
-        return {**result.to_json(), "task": self.task, "method": self.policy.method, "images": self._images_seen(),
+        return {**result.to_json(), "task": self.task, "method": self.policy.method, "images": self.ablation.images_seen,
                 "checkpoint": str(self.registry[self.task].checkpoint),
                 "duration_s": round(time.monotonic() - t_start, 3)}
-
-    def _images_seen(self) -> str:
-        """What the model saw in the last run: its camera's images, or an ablation's."""
-        if not self.ablation.ablated:
-            return "camera"
-        return {"grey": "grey", "shuffle": "another episode's"}[self.ablation.kind]
 
     def _take_hand_shape(self, state, shape: np.ndarray, clock: RunClock) -> None:
         """Bring the policy's hands to their pre-manipulation shape, the palms held at T_m."""
